@@ -51,10 +51,18 @@ def build_parser() -> argparse.ArgumentParser:
                    help="bench advances on the wall clock every T_s (default: lockstep, one period per command)")
     s.add_argument("--substeps", type=int, default=30, help="bench fine-grid points per period (default 30)")
     s.add_argument("--state-dir", metavar="DIR",
-                   help="keep the agreed contract in DIR/contract.json (atomic writes); a restart resumes it")
+                   help="keep the agreed contracts in DIR (contract.json, contract-<controller>.json; atomic "
+                        "writes); a restart resumes those computed from the same model and settings")
     s.add_argument("--on-breach", choices=["reject", "clamp"], default="reject",
                    help="a command outside U_a or stepping beyond the agreed Delta U is rejected (the last "
                         "command is held) or clamped into the contract (default: reject)")
+    s.add_argument("--round-digits", type=int, metavar="N",
+                   help="disclosure control: declare every error bound rounded UP and U_a rounded INWARD to N "
+                        "significant digits (the declared sets stay valid); W_x_paper is then left out "
+                        "(default: exact answers; see docs/protocol.md)")
+    s.add_argument("--menu", metavar="MENU.toml",
+                   help="disclosure control: answer only these (T_s, Delta U) pairs, listed in the declaration: "
+                        "[[offer]] tables with ts = seconds and du_max = [one per input] (default: any)")
     s.add_argument("--bench-actuator", metavar="ACT.toml",
                    help="simulate this actuator on the bench instead of the declared one (fault tests: a "
                         "slower actuator than declared breaches the contract)")

@@ -13,6 +13,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from protocol.config import ConfigError
+
+from .disclosure import Disclosure
 from .error_sets import ErrorSets, error_sets
 from .model import ActuatorModel
 
@@ -26,23 +29,46 @@ class DeclaredRange:
     u_min: np.ndarray
     u_max: np.ndarray
     dc_gain: np.ndarray | None = None
+    menu: tuple | None = None
+
+
+@dataclass(frozen=True)
+class DeclaredErrorSets:
+    """W_x, W_u as declared under disclosure control (rounded up; no W_x_paper)."""
+
+    W_x: np.ndarray
+    W_u: np.ndarray
+    W_x_paper: None = None
 
 
 class LocalActuatorPort:
-    """An in-process actuator port around a private :class:`ActuatorModel`."""
+    """An in-process actuator port around a private :class:`ActuatorModel`, optionally with the
+    service's disclosure control (:class:`~actuator_node.disclosure.Disclosure`: outward rounding,
+    a menu), so that its cost can be measured without Zenoh."""
 
-    def __init__(self, model: ActuatorModel):
+    def __init__(self, model: ActuatorModel, disclosure: Disclosure | None = None):
         if not isinstance(model, ActuatorModel):
             raise TypeError("LocalActuatorPort needs an ActuatorModel (actuator_node.load_actuator or "
                             "ActuatorModel.from_matrices)")
         self._model = model
+        self._disclosure = disclosure or Disclosure()
+        self._range = self._disclosure.declared_range(model.u_min, model.u_max)
         self.requests = 0
 
     def declare(self) -> DeclaredRange:
-        m = self._model
-        return DeclaredRange(m.u_min.copy(), m.u_max.copy(), None if m.dc_gain is None else m.dc_gain.copy())
+        m, d = self._model, self._disclosure
+        menu = None if d.menu is None else tuple((ts, np.array(du)) for ts, du in d.menu)
+        return DeclaredRange(np.array(self._range[0]), np.array(self._range[1]),
+                             None if m.dc_gain is None else m.dc_gain.copy(), menu)
 
-    def error_sets(self, du_max, ts, A_p, B_p) -> ErrorSets:
+    def error_sets(self, du_max, ts, A_p, B_p) -> ErrorSets | DeclaredErrorSets:
         """(16a)-(16b) for Delta U = {|du| <= du_max}, T_s and the plant's input channel (A_p, B_p)."""
         self.requests += 1
-        return error_sets(self._model, A_p, B_p, ts, du_max)
+        d = self._disclosure
+        if not d.match(float(ts), [float(v) for v in np.ravel(du_max)]):
+            raise ConfigError(f"(ts, du_max) = ({float(ts):g}, {np.ravel(du_max).tolist()}) is not on this "
+                              "actuator's menu")
+        e = error_sets(self._model, A_p, B_p, ts, du_max)
+        if d.round_digits is None:
+            return e
+        return DeclaredErrorSets(np.array(d.bounds(e.W_x.tolist())), np.array(d.bounds(e.W_u.tolist())))

@@ -2,55 +2,80 @@
 
 Queryables (keys from :mod:`protocol.keys`):
 
-* ``declaration``: replies :class:`ActuatorDeclaration` (U_a, and the dc gain if not unit);
+* ``declaration``: replies :class:`ActuatorDeclaration` (U_a, the dc gain if not unit, the menu);
 * ``error_sets``: :class:`ErrorSetRequest` in, :class:`ErrorSetReply` out (Section III-A);
-* ``contract``: :class:`ContractAcceptance` in, :class:`ContractAck` out;
+* ``contract``: :class:`ContractAcceptance` in, :class:`ContractAck` out (opens a session);
+* ``contract/current``: :class:`ContractQuery` (or nothing) in, the contract held for that controller;
 * ``bench/reset`` and ``bench/report``: start a closed loop on the bench, get its verdict;
-* ``ping``: echoes its payload (the raw round-trip baseline of ``make bench``).
+* ``ping``: echoes its payload, up to MAX_PAYLOAD_BYTES (the raw round-trip baseline of ``make bench``).
 
-The bench subscribes to ``bench/command`` and publishes :class:`PlantState` (x_p only) on
-``bench/state``. Lockstep (default): every command for the current instant k advances the true
-cascade by one period and publishes x_p(k+1). Real time (``--realtime``): the bench advances on
-the wall clock every T_s, holding the last command when none arrived in time.
+**Contract sessions.** The actuator holds one contract per controller id. Accepting one opens that
+controller's session and returns its key (:mod:`protocol.auth`); an acceptance for a controller
+whose loop runs is refused (``CONFLICT``), so no peer can swap the contract under a running loop.
+The bench runs one loop at a time, owned by the session that started it: a reset, command or
+report request without that session's tag is refused (``FORBIDDEN``) or dropped and counted, and
+never changes what the owner's loop applies. Commands must be for the current k with a sequence
+number above every one seen. Only the owner's liveliness token going away marks the loop
+``controller_lost``.
 
-A bad request never crashes the node: it gets ``reply_err`` with an :class:`ErrorReply` whose
-code says what was wrong, and the node keeps serving. Replies are computed from the private model;
-no actuator parameter or state is ever put on the wire, except the declared dc gain (public, part of
-the declaration; see docs/protocol.md).
+**Fair, bounded service.** Error sets are computed on a worker thread, not on Zenoh's: requests
+wait in a :class:`~actuator_node.stores.FairQueue` (per requester and in total); a full queue is
+answered ``BUSY`` at once. Answers and refusals are cached by (A_p, B_p, T_s), the cost of a
+request is bounded before the work starts (:func:`~actuator_node.error_sets.predicted_horizons`),
+and everything a peer can make grow is bounded by bytes. State and event publishers never block:
+they drop for a subscriber that stops reading (congestion control DROP) and run outside every
+lock, so the real-time bench keeps its period whatever any subscriber does.
+
+A bad request never crashes the node: it gets ``reply_err`` with an :class:`ErrorReply` whose code
+says what was wrong, and the node keeps serving. No actuator parameter or state is ever put on the
+wire, except the declared dc gain and menu (public, part of the declaration; docs/protocol.md).
 """
 
 from __future__ import annotations
 
+import hashlib
+import secrets
 import logging
 import math
+import struct
 import threading
 import time
 from collections import OrderedDict
+from pathlib import Path
 
 import numpy as np
 import zenoh
 
 from protocol import (
-    ActuatorDeclaration, BenchReport, Command, ContractAck, ContractAcceptance, ErrorCode, ErrorReply,
-    ErrorSetReply, ErrorSetRequest, Keys, LoopStart, PlantState, ProtocolError, content_hash, decode,
+    MAX_PAYLOAD_BYTES, ActuatorDeclaration, BenchReport, Command, ContractAck, ContractAcceptance, ErrorCode,
+    ErrorReply, ErrorSetReply, ErrorSetRequest, Keys, LoopStart, PlantState, ProtocolError, decode,
     encode,
 )
+from protocol.auth import command_tag, issuer_tag, new_session_key, request_tag, tag_ok
 from protocol.config import ConfigError
-from protocol.contract_store import load_contract, save_contract
+from protocol.contract_store import ContractMismatch, clean_temp, contract_file, fingerprint, load_contract, save_contract
+from protocol.messages import ContractQuery, Offer
 from protocol.tap import tap
 
-from .bench import Bench, BenchCase, TruthMonitor
-from .error_sets import check_request, error_gains
+from .bench import BenchCase
+from .bench_loop import BenchLoop, Session
+from .disclosure import Disclosure
+from .error_sets import MAX_HORIZON, ROUNDOFF_INFLATION, TAIL_ABS_TOL, TAIL_REL_TOL, check_request, error_gains
 from .model import ActuatorModel
+from .stores import ByteLRU, FairQueue, client_of, list_bytes
 
 __all__ = ["ActuatorService"]
 
 log = logging.getLogger("actuator_node")
 
-GAINS_CACHE = 32       # (A_p, B_p, T_s) channels remembered
-REPLIES_KEPT = 16384   # distinct (du_max, ts, W_x, W_u) answers remembered for contract acceptance
-SAME_ANSWER_KEPT = 64  # replies kept per distinct answer (they differ in request id only)
-LOOPS_KEPT = 16        # finished loops whose reports can still be asked for
+GAINS_BYTES = 4 << 20          # computed gains and cached refusals, by (A_p, B_p, T_s)
+QUEUE_PER_CLIENT = 4           # error-set requests waiting, per requester
+QUEUE_ITEMS = 64               # ... and in total
+QUEUE_BYTES = 4 << 20          # ... in bytes (payloads)
+SESSIONS_KEPT = 64             # contract sessions held (an idle one goes first)
+LOOPS_KEPT = 16                # loops whose reports can still be asked for
+LOOP_IDLE_SECONDS = 60.0       # a loop without a command of its owner for this long no longer blocks the bench
+EVENTS_PER_SECOND = 20         # events about refused peers, at most (the rest are counted only)
 
 
 def _payload(q) -> bytes:
@@ -64,46 +89,31 @@ def _reply(query, data: bytes) -> None:
     query.reply(query.key_expr, data)
 
 
-class _Loop:
-    """One closed loop on the bench (lockstep or real time)."""
+_last_trim = [0.0]
 
-    def __init__(self, loop_id: str, case: BenchCase, actuator: ActuatorModel, substeps: int):
-        self.loop_id = loop_id
-        # ``actuator`` is the TRUE actuator of the bench (normally the declared model)
-        self.bench = Bench(case.plant, actuator, case.ts, substeps=substeps)
-        self.monitor = TruthMonitor(case.check)
-        self.seq = 0
-        self.stale = 0
-        self.missing = 0
-        self.latencies: list[float] = []
-        self.published_at = time.perf_counter()
-        self.pending: np.ndarray | None = None   # real time: command for the current k
-        self.last_u = np.zeros(actuator.m)       # the command held over the current period
-        self.last_cmd_seq = -1
-        self.breaches = 0
-        self.controller_lost = False
 
-    def state(self) -> PlantState:
-        msg = PlantState(loop_id=self.loop_id, seq=self.seq, k=self.bench.k, t=self.bench.t,
-                         x_p=self.bench.x_p.tolist(), u_held=self.last_u.tolist())
-        self.seq += 1
-        return msg
+def _trim_heap() -> None:
+    """Give the heap freed after an oversized payload back to the OS (glibc ``malloc_trim``; at
+    most once a second). Zenoh has to receive a payload whole before the size check can refuse
+    it, and glibc would otherwise keep those pages: six 50 MiB pings left the RSS 90 MB higher."""
+    now = time.monotonic()
+    if now - _last_trim[0] < 1.0:
+        return
+    _last_trim[0] = now
+    try:
+        import ctypes
 
-    def advance(self, u: np.ndarray) -> None:
-        self.monitor.update(self.bench.apply(u))
-        self.last_u = u
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass   # not glibc: nothing to do
 
-    def report(self) -> BenchReport:
-        lat = np.array(self.latencies) if self.latencies else np.zeros(1)
-        m = self.monitor
-        return BenchReport(
-            loop_id=self.loop_id, steps=m.steps, violations=m.violations,
-            max_constraint_ratio=float(m.max_ratio.max()), intersample_max_ratio=float(m.inter_ratio.max()),
-            max_ratio_by_quantity=m.max_ratio.tolist(), intersample_ratio_by_quantity=m.inter_ratio.tolist(),
-            stale_commands=self.stale, missing_commands=self.missing, contract_breaches=self.breaches,
-            controller_lost=self.controller_lost,
-            latency_median=float(np.median(lat)), latency_p99=float(np.percentile(lat, 99)),
-        )
+
+def _channel_key(req: ErrorSetRequest) -> bytes:
+    """A 32-byte digest of (A_p, B_p, T_s): the cache key of the gains (not the lists themselves,
+    which are up to 2,500 floats)."""
+    flat = [v for row in req.A_p for v in row] + [v for row in req.B_p for v in row]
+    h = hashlib.sha256(struct.pack(f"<IId{len(flat)}d", len(req.A_p), len(req.B_p[0]), req.ts, *flat))
+    return h.digest()
 
 
 class ActuatorService:
@@ -112,34 +122,51 @@ class ActuatorService:
     def __init__(self, session: "zenoh.Session", keys: Keys, model: ActuatorModel,
                  bench: BenchCase | None = None, realtime: bool = False, substeps: int = 30,
                  state_dir: str | None = None, on_breach: str = "reject",
-                 bench_actuator: ActuatorModel | None = None):
+                 bench_actuator: ActuatorModel | None = None, disclosure: Disclosure | None = None):
         if on_breach not in ("reject", "clamp"):
             raise ConfigError(f"--on-breach: expected reject or clamp, got {on_breach!r}")
         self.session, self.keys, self.model = session, keys, model
         self.bench_case, self.realtime, self.substeps = bench, realtime, substeps
         self.state_dir, self.on_breach = state_dir, on_breach
+        self.disclosure = disclosure or Disclosure()
+        self._u_decl = self.disclosure.declared_range(model.u_min, model.u_max)   # refuses an emptied U_a
+        if self.disclosure.menu is not None and any(len(d) != model.m for _, d in self.disclosure.menu):
+            raise ConfigError(f"--menu: every offer needs {model.m} du_max value(s), one per input")
         # the bench simulates this actuator; a test sets a slower one than the declared model
         self.truth = bench_actuator or model
         self._lock = threading.RLock()
-        self._gains: OrderedDict[tuple, tuple] = OrderedDict()   # (A_p, B_p, T_s) -> gains as lists
-        # Replies indexed by what an acceptance names (du_max, ts, W_x, W_u): an acceptance finds its
-        # candidates in O(1) and hashes only those, however many other sessions are querying.
-        self._replies: OrderedDict[tuple, list] = OrderedDict()   # key -> [[reply, hash or None], ...]
-        self.contract: ErrorSetReply | None = None
-        self.contract_id: str | None = None
-        self._loops: OrderedDict[str, _Loop] = OrderedDict()
-        self._current: _Loop | None = None
-        self.counters = {"requests": 0, "errors": 0, "commands": 0}
+        self._persist_lock = threading.Lock()
+        self._gains = ByteLRU(GAINS_BYTES)           # channel digest -> gains lists, or a cached refusal
+        # the secret of the issuer tags: an acceptance proves with the reply's tag that this
+        # process declared the sets, so no reply is kept for it (nothing a peer can fill)
+        self._issuer = secrets.token_bytes(32)
+        self._work = FairQueue(QUEUE_PER_CLIENT, QUEUE_ITEMS, QUEUE_BYTES)
+        self._sessions: OrderedDict[str, Session] = OrderedDict()
+        self._loops: OrderedDict[str, BenchLoop] = OrderedDict()
+        self._current: BenchLoop | None = None
+        self.counters = {"requests": 0, "errors": 0, "commands": 0, "busy": 0, "forbidden": 0,
+                         "foreign_commands": 0, "conflicts": 0}
+        self._event_budget = (time.monotonic(), 0)
         self._stop = threading.Event()
         self._entities = []
+        self.fingerprint = fingerprint(
+            model={f: getattr(model, f).tolist() for f in ("A", "B", "C", "D", "u_min", "u_max")},
+            dc_gain=None if model.dc_gain is None else model.dc_gain.tolist(),
+            disclosure=self.disclosure.settings(),
+            algorithm=[TAIL_REL_TOL, TAIL_ABS_TOL, MAX_HORIZON, ROUNDOFF_INFLATION])
         if state_dir:
-            self._restore_contract()
+            self._restore_contracts()
         s, k = session, keys
-        self._state_pub = s.declare_publisher(k.plant_state, congestion_control=zenoh.CongestionControl.BLOCK)
-        self._events = s.declare_publisher(k.events, congestion_control=zenoh.CongestionControl.BLOCK)
+        # DROP: a subscriber that stops reading loses states, it never stalls the bench; express:
+        # each state leaves at once instead of waiting to be batched
+        self._state_pub = s.declare_publisher(k.plant_state, congestion_control=zenoh.CongestionControl.DROP,
+                                              express=True)
+        self._events = s.declare_publisher(k.events, congestion_control=zenoh.CongestionControl.DROP)
+        self._worker = threading.Thread(target=self._serve_error_sets, name="error-sets", daemon=True)
+        self._worker.start()
         self._entities += [
             s.declare_queryable(k.declaration, self._guard(self._on_declaration)),
-            s.declare_queryable(k.error_sets, self._guard(self._on_error_sets)),
+            s.declare_queryable(k.error_sets, self._on_error_sets_query),
             s.declare_queryable(k.contract, self._guard(self._on_contract)),
             s.declare_queryable(k.contract_current, self._guard(self._on_contract_current)),
             s.declare_queryable(k.ping, self._on_ping),
@@ -158,30 +185,38 @@ class ActuatorService:
         self._token = s.liveliness().declare_token(k.liveliness)
 
     # plumbing ---------------------------------------------------------------------------------
-    def _guard(self, handler):
-        """Every query gets exactly one answer; nothing escapes into Zenoh's threads."""
+    def _answer(self, query, handler, data: bytes) -> None:
+        """Exactly one answer to ``query``; nothing escapes (the caller finalises the query)."""
+        self.counters["requests"] += 1
+        try:
+            reply = handler(data)
+            _reply(query, encode(reply, revalidate=False))   # just built, hence validated
+        except ProtocolError as exc:
+            self._reply_err(query, exc.code, exc.message, exc.request_id)
+        except ConfigError as exc:
+            msg = str(exc)
+            code = ErrorCode.BAD_DIMENSIONS if ("shape" in msg or "expected" in msg) else ErrorCode.BAD_VALUE
+            self._reply_err(query, code, msg)
+        except Exception as exc:  # never crash, never leak internals
+            log.exception("internal error answering %s", query.key_expr)
+            self._reply_err(query, ErrorCode.INTERNAL, f"internal error ({type(exc).__name__})")
 
+    def _guard(self, handler):
         def run(query):
             with query:
-                self.counters["requests"] += 1
-                try:
-                    reply = handler(_payload(query))
-                    _reply(query, encode(reply, revalidate=False))   # just built, hence validated
-                except ProtocolError as exc:
-                    self._reply_err(query, exc.code, exc.message, exc.request_id)
-                except ConfigError as exc:
-                    msg = str(exc)
-                    code = ErrorCode.BAD_DIMENSIONS if ("shape" in msg or "expected" in msg) else ErrorCode.BAD_VALUE
-                    self._reply_err(query, code, msg)
-                except Exception as exc:  # never crash, never leak internals
-                    log.exception("internal error answering %s", query.key_expr)
-                    self._reply_err(query, ErrorCode.INTERNAL, f"internal error ({type(exc).__name__})")
+                size = 0 if query.payload is None else len(query.payload)
+                if size > MAX_PAYLOAD_BYTES:       # refused before the payload is copied
+                    self._reply_err(query, ErrorCode.TOO_LARGE, f"payload is {size} bytes, limit is {MAX_PAYLOAD_BYTES}")
+                else:
+                    self._answer(query, handler, _payload(query))
+            if size > MAX_PAYLOAD_BYTES:
+                _trim_heap()
 
         return run
 
     def _reply_err(self, query, code: ErrorCode, message: str, request_id: str | None = None) -> None:
         self.counters["errors"] += 1
-        log.info("refused %s: %s %s", query.key_expr, code, message)
+        log.debug("refused %s: %s %s", query.key_expr, code, message)
         try:
             data = encode(ErrorReply(code=code, message=message[:1000], request_id=request_id))
             tap("actuator", "reply-err-out", query.key_expr, data)
@@ -189,7 +224,17 @@ class ActuatorService:
         except Exception:  # the reply itself must never take the node down
             log.exception("could not send error reply")
 
-    def _event(self, text: str) -> None:
+    def _event(self, text: str, peer: bool = False) -> None:
+        """Publish an event (never blocks: DROP). Events about refused peers are rate limited, so a
+        flood of bad messages cannot become a flood of events."""
+        if peer:
+            now = time.monotonic()
+            t0, n = self._event_budget
+            if now - t0 >= 1.0:
+                t0, n = now, 0
+            self._event_budget = (t0, n + 1)
+            if n >= EVENTS_PER_SECOND:
+                return
         log.info(text)
         try:
             tap("actuator", "put", self.keys.events, text.encode())
@@ -197,21 +242,70 @@ class ActuatorService:
         except Exception:
             pass
 
-    @staticmethod
-    def _on_ping(query) -> None:
+    def _on_ping(self, query) -> None:
         with query:
-            _reply(query, _payload(query))
+            size = 0 if query.payload is None else len(query.payload)
+            if size > MAX_PAYLOAD_BYTES:
+                self._reply_err(query, ErrorCode.TOO_LARGE, f"ping payload is {size} bytes, limit is {MAX_PAYLOAD_BYTES}")
+            else:
+                _reply(query, _payload(query))
+        if size > MAX_PAYLOAD_BYTES:
+            _trim_heap()
+
+
 
     # contract queryables --------------------------------------------------------------------
     def _on_declaration(self, payload: bytes) -> ActuatorDeclaration:
-        """Step 1 of Algorithm 1: U_a, and the dc gain K_a = diag(dc_gain) when the model declares
-        one (public by design; a unit-gain actuator sends no dc_gain field at all)."""
+        """Step 1 of Algorithm 1: U_a (rounded inward under disclosure control), the dc gain
+        K_a = diag(dc_gain) when the model declares one, and the menu if there is one."""
         m = self.model
         gain = None if m.dc_gain is None else m.dc_gain.tolist()
-        return ActuatorDeclaration(actuator_id=self.keys.actuator_id, n_inputs=m.m,
-                                   u_min=m.u_min.tolist(), u_max=m.u_max.tolist(), dc_gain=gain)
+        menu = None if self.disclosure.menu is None else [Offer(ts=ts, du_max=list(du)) for ts, du in self.disclosure.menu]
+        lo, hi = self._u_decl
+        return ActuatorDeclaration(actuator_id=self.keys.actuator_id, n_inputs=m.m, u_min=lo, u_max=hi,
+                                   dc_gain=gain, menu=menu)
 
-    def _on_error_sets(self, payload: bytes) -> ErrorSetReply:
+    def _on_error_sets_query(self, query) -> None:
+        """Zenoh's thread: size check and decoding (bounded by the payload limit); a request whose
+        answer or refusal is cached is answered here at once (a lookup and a few products); any
+        other goes to the worker through the fair queue, or is answered BUSY at once."""
+        size = 0 if query.payload is None else len(query.payload)
+        if size > MAX_PAYLOAD_BYTES:
+            with query:
+                self._reply_err(query, ErrorCode.TOO_LARGE, f"payload is {size} bytes, limit is {MAX_PAYLOAD_BYTES}")
+            _trim_heap()
+            return
+        data = _payload(query)
+        try:
+            req, key = self._parse(data)
+        except Exception:
+            with query:                     # the typed refusal of a malformed request
+                self._answer(query, self._parse, data)
+            return
+        client = client_of(req.request_id)
+        g = self._gains.get(key)
+        if g is not None:
+            with query:
+                self._answer(query, lambda _: self._error_sets(req, key, g), data)
+            return
+        if not self._work.offer(client, (query, req, key, client), size + 1024):
+            with query:
+                self.counters["busy"] += 1
+                self._reply_err(query, ErrorCode.BUSY, "the actuator is busy (too many error-set requests waiting); "
+                                "retry after a short backoff", req.request_id)
+
+    def _serve_error_sets(self) -> None:
+        """The worker: one request at a time, round robin over requesters."""
+        while not self._stop.is_set():
+            item = self._work.take(timeout=0.5)
+            if item is None:
+                continue
+            query, req, key, client = item
+            with query:
+                self._answer(query, lambda _: self._error_sets(req, key), b"")
+
+    def _parse(self, payload: bytes) -> tuple[ErrorSetRequest, bytes]:
+        """Decode and check an error-set request; returns it with its channel's cache key."""
         req = decode(payload, ErrorSetRequest)   # schema, finiteness, square A_p, B_p rows x len(du_max)
         m = self.model.m
         if req.n_inputs != m:
@@ -220,23 +314,31 @@ class ActuatorService:
         du = req.du_max
         if min(du) <= 0:
             raise ProtocolError(ErrorCode.BAD_VALUE, "du_max: every entry must be > 0", req.request_id)
-        # The gains depend on (A_p, B_p, T_s) only; W is linear in du_max (16a)-(16b). The request
-        # path is plain Python on small lists: it runs cold, once per query, where numpy's
-        # per-call overhead would dominate.
-        key = (tuple(map(tuple, req.A_p)), tuple(map(tuple, req.B_p)), req.ts)
-        with self._lock:
+        if not self.disclosure.match(req.ts, du):
+            raise ProtocolError(ErrorCode.BAD_VALUE, f"(ts, du_max) = ({req.ts:g}, {du}) is not on this actuator's "
+                                "menu; its declaration lists the (ts, du_max) pairs it answers", req.request_id)
+        return req, _channel_key(req)
+
+    def _error_sets(self, req: ErrorSetRequest, key: bytes, g=None) -> ErrorSetReply:
+        """(16a)-(16b) for a parsed request, from the cached gains ``g`` or computed now."""
+        du = req.du_max
+        # The gains depend on (A_p, B_p, T_s) only; W is linear in du_max (16a)-(16b). Refusals are
+        # cached as well, so a repeated bad request costs a lookup. The request path is plain
+        # Python on small lists, where numpy's per-call overhead would dominate.
+        if g is None:
             g = self._gains.get(key)
         if g is None:
             try:
                 A_p, B_p, _, _ = check_request(self.model, np.array(req.A_p), np.array(req.B_p), req.ts, np.array(du))
                 G = error_gains(self.model, A_p, B_p, req.ts)
+                g = (G.Hx.tolist(), G.Hu.tolist(), G.Hx_paper.tolist(), G.horizon, G.tail_x.tolist(),
+                     G.tail_u.tolist())
+                self._gains.put(key, g, list_bytes(*g[:3], *g[4:]))
             except ConfigError as exc:
-                raise ProtocolError(ErrorCode.BAD_VALUE, str(exc), req.request_id) from None
-            g = (G.Hx.tolist(), G.Hu.tolist(), G.Hx_paper.tolist(), G.horizon, G.tail_x.tolist(), G.tail_u.tolist())
-            with self._lock:
-                self._gains[key] = g
-                if len(self._gains) > GAINS_CACHE:
-                    self._gains.popitem(last=False)
+                g = ProtocolError(ErrorCode.BAD_VALUE, str(exc))
+                self._gains.put(key, g, 800 + len(g.message))   # ~740 B measured (tracemalloc)
+        if isinstance(g, ProtocolError):
+            raise ProtocolError(g.code, g.message, req.request_id)
         Hx, Hu, Hxp, horizon, tx, tu = g
 
         def times(M):
@@ -246,186 +348,283 @@ class ActuatorService:
         tail = max(times(tx) + times(tu))
         if not all(math.isfinite(w) and w >= 0 for w in W_x + W_u + W_xp):
             raise ProtocolError(ErrorCode.INFEASIBLE, "no finite error set for this Delta U and T_s", req.request_id)
+        d = self.disclosure
+        if d.round_digits is not None:   # outward: the declared sets still contain the true ones
+            W_x, W_u, W_xp, tail, horizon = d.bounds(W_x), d.bounds(W_u), None, d.bounds([tail])[0], d.horizon(horizon)
         # built from validated inputs and checked values: no second validation pass
         reply = ErrorSetReply.model_construct(request_id=req.request_id, du_max=list(du), ts=req.ts, W_x=W_x,
-                                              W_u=W_u, W_x_paper=W_xp, truncation=horizon, tail_bound=tail)
-        self._remember(reply, None)      # hashed only when a contract names it
+                                              W_u=W_u, W_x_paper=W_xp, truncation=horizon, tail_bound=tail,
+                                              issuer_tag=issuer_tag(self._issuer, du, req.ts, W_x, W_u))
         return reply
-
-    def _remember(self, reply: ErrorSetReply, cid: str | None) -> None:
-        key = (tuple(reply.du_max), reply.ts, tuple(reply.W_x), tuple(reply.W_u))
-        with self._lock:
-            same = self._replies.get(key)
-            if same is None:
-                same = self._replies[key] = []
-                if len(self._replies) > REPLIES_KEPT:
-                    self._replies.popitem(last=False)
-            else:
-                self._replies.move_to_end(key)
-            same.append([reply, cid])
-            del same[:-SAME_ANSWER_KEPT]
-
-    def _find_reply(self, acc: ContractAcceptance) -> ErrorSetReply | None:
-        key = (tuple(acc.du_max), acc.ts, tuple(acc.W_x), tuple(acc.W_u))
-        with self._lock:
-            for entry in reversed(self._replies.get(key, [])):
-                if entry[1] is None:
-                    entry[1] = content_hash(entry[0])
-                if entry[1] == acc.contract_id:
-                    return entry[0]
-        return None
 
     def _on_contract(self, payload: bytes) -> ContractAck:
         acc = decode(payload, ContractAcceptance)
-        reply = self._find_reply(acc)
-        if reply is None:
-            raise ProtocolError(ErrorCode.BAD_VALUE, f"unknown contract id {acc.contract_id[:16]}...: accept a "
-                                "reply this node sent (contract_id = content_hash(reply))")
-        if (acc.du_max, acc.ts, acc.W_x, acc.W_u) != (reply.du_max, reply.ts, reply.W_x, reply.W_u):
-            raise ProtocolError(ErrorCode.BAD_VALUE, "the accepted contract's fields differ from the reply it names")
-        if not acc.accepted:
-            return ContractAck(contract_id=acc.contract_id, accepted=False, message="declined contract noted")
+        owner = acc.owner
+        terms = {"du_max": list(acc.du_max), "ts": acc.ts, "W_x": list(acc.W_x), "W_u": list(acc.W_u)}
+        genuine = tag_ok(issuer_tag(self._issuer, acc.du_max, acc.ts, acc.W_x, acc.W_u), acc.issuer_tag)
         with self._lock:
-            self._hold(reply, acc.contract_id)
-            if self.state_dir:
-                save_contract(self.state_dir, acc.contract_id, reply.model_dump(mode="json"))
-        self._event(f"contract {acc.contract_id[:12]} agreed: du_max {reply.du_max}, ts {reply.ts}")
-        return ContractAck(contract_id=acc.contract_id, accepted=True, message="contract agreed")
+            old = self._sessions.get(owner)
+            # a contract restored from disk (no key yet) may be accepted again by its controller
+            restored = (old is not None and old.key is None and old.contract_id == acc.contract_id
+                        and old.terms == terms)
+        if not (genuine or restored):
+            raise ProtocolError(ErrorCode.BAD_VALUE, f"unknown contract id {acc.contract_id[:16]}...: accept a reply "
+                                "of this actuator process as it was sent, with its issuer_tag (a reply of an earlier "
+                                "run, or with other sets, is not one: ask for the error sets again)")
+        with self._lock:
+            old = self._sessions.get(owner)
+            if old is not None and self._running(old.loop):
+                self.counters["conflicts"] += 1
+                raise ProtocolError(ErrorCode.CONFLICT, f"controller {owner!r} has loop {old.loop.loop_id!r} running "
+                                    "on the bench; its contract cannot change until the loop's report is asked for")
+            if not acc.accepted:
+                return ContractAck(contract_id=acc.contract_id, accepted=False, message="declined contract noted")
+            sess = Session(owner, terms, acc.contract_id, new_session_key())
+            if old is not None and old.loop is not None:
+                old.loop.ended = True
+            self._sessions[owner] = sess
+            self._sessions.move_to_end(owner)
+            self._evict_sessions()
+        if self.state_dir:
+            with self._persist_lock:
+                save_contract(self.state_dir, acc.contract_id, terms, self.fingerprint, contract_file(owner))
+        self._event(f"contract {acc.contract_id[:12]} agreed with {owner}: du_max {terms['du_max']}, ts {acc.ts}")
+        return ContractAck(contract_id=acc.contract_id, accepted=True, message="contract agreed",
+                           session_key=sess.key)
 
-    def _hold(self, reply: ErrorSetReply, cid: str) -> None:
-        """The agreed contract, and its Delta U as an array for the per-command check."""
-        self.contract, self.contract_id = reply, cid
-        self._du_max = np.array(reply.du_max)
+    def _evict_sessions(self) -> None:
+        """Keep at most SESSIONS_KEPT sessions: the oldest without a running loop go first."""
+        for cid in list(self._sessions):
+            if len(self._sessions) <= SESSIONS_KEPT:
+                break
+            if not self._running(self._sessions[cid].loop):
+                del self._sessions[cid]
 
     def _on_contract_current(self, payload: bytes) -> ContractAck:
+        owner = decode(payload, ContractQuery).controller_id if payload else "controller"
         with self._lock:
-            cid = self.contract_id
-        if cid is None:
-            raise ProtocolError(ErrorCode.BAD_VALUE, "no contract agreed with this actuator")
-        return ContractAck(contract_id=cid, accepted=True, message="contract held")
+            sess = self._sessions.get(owner)
+        if sess is None:
+            raise ProtocolError(ErrorCode.BAD_VALUE, f"no contract agreed with this actuator for controller {owner!r}")
+        return ContractAck(contract_id=sess.contract_id, accepted=True, message="contract held")
 
-    def _restore_contract(self) -> None:
-        stored = load_contract(self.state_dir)
-        if stored is None:
-            return
-        cid, content = stored
-        try:
-            reply = ErrorSetReply.model_validate(content)
-        except Exception:
-            raise ConfigError(f"{self.state_dir}: stored contract is not an error-set reply; remove it") from None
-        if content_hash(reply) != cid:
-            raise ConfigError(f"{self.state_dir}: stored contract id does not match its content; remove it")
-        self._hold(reply, cid)
-        self._remember(reply, cid)
-        log.info("resumed contract %s from %s", cid[:12], self.state_dir)
+    def _restore_contracts(self) -> None:
+        """Resume the contracts of ``state_dir`` that this model and these settings computed. One
+        computed from another model (or other disclosure settings, or by an older version without
+        a fingerprint) is set aside as ``*.stale`` with a warning: the controller renegotiates."""
+        d = Path(self.state_dir)
+        for p in clean_temp(d):
+            log.warning("removed %s (left by an interrupted write)", p)
+        for path in sorted(d.glob("contract*.json")) if d.is_dir() else []:
+            owner = "controller" if path.name == "contract.json" else path.stem[len("contract-"):]
+            try:
+                stored = load_contract(d, self.fingerprint, path.name)
+            except ContractMismatch as exc:
+                stale = path.with_name(path.name + ".stale")
+                path.replace(stale)
+                log.warning("%s; moved to %s, controller %r must negotiate again", exc, stale.name, owner)
+                continue
+            if stored is None:
+                continue
+            cid, content = stored
+            if (not isinstance(content, dict) or set(content) != {"du_max", "ts", "W_x", "W_u"}
+                    or len(content["du_max"]) != self.model.m):
+                raise ConfigError(f"{path}: stored contract is not one of this actuator's; remove it")
+            # no key: the controller accepts it again to open a session
+            self._sessions[owner] = Session(owner, content, cid, None)
+            log.info("resumed contract %s of controller %s from %s", cid[:12], owner, self.state_dir)
 
     # bench --------------------------------------------------------------------------------------
+    def _running(self, loop: BenchLoop | None) -> bool:
+        """A loop blocks the bench (and its owner's contract) until its report is asked for, its
+        controller is lost, or its owner has not commanded it for LOOP_IDLE_SECONDS."""
+        return (loop is not None and not loop.ended and not loop.controller_lost
+                and time.monotonic() - loop.last_activity < LOOP_IDLE_SECONDS)
+
+    def _session_for(self, start: LoopStart, purpose: str) -> Session:
+        sess = self._sessions.get(start.owner)
+        if sess is None or sess.key is None or not tag_ok(request_tag(sess.key, purpose, start.loop_id), start.auth):
+            self.counters["forbidden"] += 1
+            self._event(f"refused a bench/{purpose} for loop {start.loop_id} claiming controller {start.owner}: "
+                        "no valid session tag", peer=True)
+            raise ProtocolError(ErrorCode.FORBIDDEN, f"bench/{purpose} needs the session of controller "
+                                f"{start.owner!r}: accept a contract first and tag the request with its key "
+                                "(protocol.auth.request_tag)")
+        return sess
+
     def _on_reset(self, payload: bytes) -> PlantState:
         start = decode(payload, LoopStart)
-        loop = _Loop(start.loop_id, self.bench_case, self.truth, self.substeps)
         with self._lock:
+            sess = self._session_for(start, "reset")
+            cur = self._current
+            if self._running(cur) and cur.owner is not sess:
+                self.counters["conflicts"] += 1
+                raise ProtocolError(ErrorCode.CONFLICT, f"the bench is running loop {cur.loop_id!r} of controller "
+                                    f"{cur.owner.controller_id!r}; try again when it has ended")
+            known = self._loops.get(start.loop_id)
+            if known is not None and known.owner is not sess:
+                self.counters["conflicts"] += 1
+                raise ProtocolError(ErrorCode.CONFLICT, f"loop id {start.loop_id!r} belongs to another session; "
+                                    "use a new loop id")
+            if cur is not None and cur.owner is sess:
+                cur.ended = True          # the owner restarts: its previous loop is over
+            loop = BenchLoop(start.loop_id, self.bench_case, self.truth, self.substeps, sess, self.realtime)
             self._loops[start.loop_id] = loop
-            if len(self._loops) > LOOPS_KEPT:
+            self._loops.move_to_end(start.loop_id)
+            while len(self._loops) > LOOPS_KEPT:
                 self._loops.popitem(last=False)
+            sess.loop = loop
             self._current = loop
-            msg = loop.state()
+            msg = loop.state(first=True)
             loop.published_at = time.perf_counter()
-        self._event(f"bench loop {start.loop_id} started ({'real time' if self.realtime else 'lockstep'})")
+        self._event(f"bench loop {start.loop_id} of {sess.controller_id} started "
+                    f"({'real time' if self.realtime else 'lockstep'})")
         return msg
 
     def _on_report(self, payload: bytes) -> BenchReport:
         start = decode(payload, LoopStart)
         with self._lock:
+            sess = self._session_for(start, "report")
             loop = self._loops.get(start.loop_id)
-            if loop is None:
-                raise ProtocolError(ErrorCode.BAD_VALUE, f"no bench loop {start.loop_id!r}")
+            if loop is None or loop.owner is not sess:
+                raise ProtocolError(ErrorCode.BAD_VALUE, f"no bench loop {start.loop_id!r} of this session")
+            loop.ended = True             # the owner has its verdict: the bench is free again
             return loop.report()
 
     def _on_command(self, sample) -> None:
-        data = sample.payload.to_bytes()
+        data = sample.payload.to_bytes() if len(sample.payload) <= MAX_PAYLOAD_BYTES else b""
         tap("actuator", "sub-in", sample.key_expr, data)
         try:
             cmd = decode(data, Command)
         except ProtocolError as exc:
             self.counters["errors"] += 1
-            self._event(f"dropped a malformed command: {exc.code}")
+            self._event(f"dropped a malformed command: {exc.code}", peer=True)
             return
         except Exception:
             log.exception("dropped a command")
             return
+        event = msg = None
+        peer = False
         with self._lock:
             loop = self._current
-            if loop is None or cmd.loop_id != loop.loop_id or cmd.k != loop.bench.k or cmd.seq <= loop.last_cmd_seq:
+            if loop is None or loop.ended or cmd.loop_id != loop.loop_id:
                 if loop is not None:
-                    loop.stale += 1          # another loop, another instant, or a duplicate: never applied
+                    loop.stale += 1          # another loop's (or none running): never applied
                 return
-            u = cmd.as_array()
-            if u.shape != (self.model.m,):
-                loop.stale += 1
-                self._event(f"dropped a command with {u.size} entries (want {self.model.m})")
-                return
-            loop.last_cmd_seq = cmd.seq
-            self.counters["commands"] += 1
-            loop.latencies.append(time.perf_counter() - loop.published_at)
-            u = self._check_contract(loop, u)
-            if self.realtime:
-                loop.pending = u
-                return
-            loop.advance(u)
-            msg = loop.state()
-            loop.published_at = time.perf_counter()
+            key = loop.owner.key
+            if key is None or not tag_ok(command_tag(key, cmd.loop_id, cmd.seq, cmd.k, cmd.u), cmd.auth):
+                loop.foreign += 1            # not the owner's: counted, and it touches nothing
+                self.counters["foreign_commands"] += 1
+                event, peer = f"dropped a command for loop {loop.loop_id} without its session's tag", True
+            elif cmd.k != loop.bench.k or cmd.seq <= loop.last_cmd_seq:
+                loop.stale += 1              # another instant, or a duplicate/replay: never applied
+            else:
+                u = cmd.as_array()
+                if u.shape != (self.model.m,):
+                    loop.stale += 1
+                    event = f"dropped a command with {u.size} entries (want {self.model.m})"
+                else:
+                    loop.last_cmd_seq = cmd.seq
+                    loop.last_activity = time.monotonic()
+                    self.counters["commands"] += 1
+                    loop.latency(time.perf_counter() - loop.published_at)
+                    u, event = self._check_contract(loop, u)
+                    if self.realtime:
+                        loop.pending = u
+                    else:
+                        loop.advance(u)
+                        msg = loop.state()
+                        loop.published_at = time.perf_counter()
+        if msg is not None:                  # publish outside the lock
             self._publish_state(msg)
+        if event is not None:
+            self._event(event, peer=peer)
 
-    def _check_contract(self, loop: "_Loop", u: np.ndarray) -> np.ndarray:
-        """Assume-guarantee at run time: the command must lie in U_a and step within the agreed
-        Delta U. A breach is counted and published; it is rejected (the last command is held,
-        Delta u = 0) or clamped into the contract, as configured."""
+    def _check_contract(self, loop: BenchLoop, u: np.ndarray) -> tuple[np.ndarray, str | None]:
+        """Assume-guarantee at run time: the command must lie in U_a and step within the loop's
+        contract Delta U. A breach is counted and reported (the event text is returned, to be
+        published outside the lock); it is rejected (the last command is held, Delta u = 0) or
+        clamped into the contract, as configured."""
         lo, hi = self.model.u_min, self.model.u_max
-        du_max = None if self.contract is None else self._du_max
+        du_max = loop.owner.du_max
         du = u - loop.last_u
         bad_range = np.any(u < lo - 1e-12) or np.any(u > hi + 1e-12)
-        bad_step = du_max is not None and np.any(np.abs(du) > du_max * (1 + 1e-9) + 1e-15)
+        bad_step = np.any(np.abs(du) > du_max * (1 + 1e-9) + 1e-15)
         if not (bad_range or bad_step):
-            return u
+            return u, None
         loop.breaches += 1
         what = "outside U_a" if bad_range else f"step {np.abs(du).max():.3g} > Delta u_max"
         if self.on_breach == "clamp":
-            step = du if du_max is None else np.clip(du, -du_max, du_max)
-            fixed = np.clip(loop.last_u + step, lo, hi)
-            self._event(f"contract breach in loop {loop.loop_id} at k={loop.bench.k}: command {what}; clamped")
-            return fixed
-        self._event(f"contract breach in loop {loop.loop_id} at k={loop.bench.k}: command {what}; rejected, "
-                    "holding the last command")
-        return loop.last_u.copy()
+            fixed = np.clip(loop.last_u + np.clip(du, -du_max, du_max), lo, hi)
+            return fixed, f"contract breach in loop {loop.loop_id} at k={loop.bench.k}: command {what}; clamped"
+        return loop.last_u.copy(), (f"contract breach in loop {loop.loop_id} at k={loop.bench.k}: command {what}; "
+                                    "rejected, holding the last command")
 
     def _on_controller_liveliness(self, sample) -> None:
+        """A controller token went away: if it names the running loop's owner, confirm (another
+        session may hold a token under the same id) and mark the loop ``controller_lost``."""
         if sample.kind != zenoh.SampleKind.DELETE:
             return
+        cid = str(sample.key_expr).split("/")[-2]
         with self._lock:
             loop = self._current
-            active = loop is not None and loop.monitor.steps > 0
-            if active:
-                loop.controller_lost = True
-        if active:
-            self._event(f"controller {str(sample.key_expr).split('/')[-2]} lost during loop {loop.loop_id} at "
-                        f"k={loop.bench.k}: holding the last command")
+            mine = (loop is not None and not loop.ended and loop.owner.controller_id == cid and loop.monitor.steps > 0
+                    and not loop.confirming)
+            if mine:
+                loop.confirming = True       # one check at a time: a flapping token cannot spawn threads
+        if mine:
+            threading.Thread(target=self._confirm_lost, args=(loop, str(sample.key_expr)), daemon=True).start()
+
+    def _confirm_lost(self, loop: BenchLoop, key: str) -> None:
+        try:
+            alive = any(r.ok is not None for r in self.session.liveliness().get(key, timeout=0.5))
+        except Exception:
+            alive = False
+        finally:
+            loop.confirming = False
+        if alive:
+            self._event(f"a token {key} went away, but controller {loop.owner.controller_id} still holds one", peer=True)
+            return
+        with self._lock:
+            loop.controller_lost = True
+        self._event(f"controller {loop.owner.controller_id} lost during loop {loop.loop_id} at k={loop.bench.k}: "
+                    "holding the last command")
 
     def _tick(self) -> None:
+        """The real-time bench: one period every T_s on the monotonic clock. A period that starts
+        more than T_s / 10 late is a deadline miss; periods missed altogether (the process was
+        stopped) are simulated with the held command and only the newest state is published, so
+        a stall never turns into a burst. A loop's periods count from its reset (when its state
+        at k = 0 was sent), not from the schedule of the loop before: the first period lasts T_s
+        on the wall clock as well."""
         ts = self.bench_case.ts
         next_t = time.monotonic() + ts
+        ticking = None                     # the loop that next_t is the schedule of
         while not self._stop.wait(max(0.0, next_t - time.monotonic())):
-            next_t += ts
+            late = time.monotonic() - next_t
+            msg = None
             with self._lock:
                 loop = self._current
-                if loop is None:
+                if loop is not None and not loop.ended and loop is not ticking:
+                    ticking = loop         # a new loop: its first period ends T_s after its reset
+                    late -= loop.started + ts - next_t
+                    next_t = loop.started + ts
+                    if late < 0:
+                        continue
+                periods = 1 + max(0, int(late // ts))
+                next_t += periods * ts
+                if loop is None or loop.ended:
                     continue
-                if loop.pending is None:
-                    loop.missing += 1
-                    u = loop.last_u            # hold the last command
-                else:
-                    u = loop.pending
-                loop.pending = None
-                loop.advance(u)
+                if late > 0.1 * ts:
+                    loop.deadline_misses += periods
+                for i in range(periods):
+                    if loop.pending is None:
+                        loop.missing += 1
+                        u = loop.last_u            # hold the last command
+                    else:
+                        u = loop.pending
+                    loop.pending = None
+                    loop.advance(u)
                 msg = loop.state()
                 loop.published_at = time.perf_counter()
             self._publish_state(msg)
@@ -433,15 +632,25 @@ class ActuatorService:
     def _publish_state(self, msg: PlantState) -> None:
         data = encode(msg, revalidate=False)
         tap("actuator", "put", self.keys.plant_state, data)
-        self._state_pub.put(data)
+        try:
+            self._state_pub.put(data)
+        except Exception:
+            log.exception("could not publish a plant state")
 
     def close(self) -> None:
         self._stop.set()
+        for q, _, _ in self._work.drain():
+            try:
+                with q:
+                    self._reply_err(q, ErrorCode.BUSY, "the actuator is shutting down")
+            except Exception:
+                pass
         for e in [self._token, *self._entities, self._state_pub, self._events]:
             try:
                 e.undeclare()
             except Exception:
                 pass
+        self._worker.join(timeout=2)
 
 
 def serve_main(args) -> int:
@@ -451,6 +660,7 @@ def serve_main(args) -> int:
     from protocol.session import make_config, open_session
 
     from .bench import load_bench_case
+    from .disclosure import load_menu
     from .model import load_actuator
 
     model = load_actuator(args.actuator)
@@ -460,6 +670,8 @@ def serve_main(args) -> int:
     case = load_bench_case(args.bench_case) if args.bench_case else None
     if case is not None and case.plant.B.shape[1] != model.m:
         raise ConfigError(f"{args.bench_case}: plant.B has {case.plant.B.shape[1]} input(s), the actuator {model.m}")
+    disclosure = Disclosure(getattr(args, "round_digits", None),
+                            load_menu(args.menu, model.m) if getattr(args, "menu", None) else None)
     try:
         keys = Keys(args.prefix, args.id)
     except ValueError as exc:
@@ -471,11 +683,15 @@ def serve_main(args) -> int:
     session = open_session(cfg)
     try:
         svc = ActuatorService(session, keys, model, case, realtime=args.realtime, substeps=args.substeps,
-                              state_dir=args.state_dir, on_breach=args.on_breach, bench_actuator=truth)
+                              state_dir=args.state_dir, on_breach=args.on_breach, bench_actuator=truth,
+                              disclosure=disclosure)
         log.info("actuator %s serving under %s (bench: %s)", keys.actuator_id, keys.actuator,
                  "off" if case is None else ("real time" if args.realtime else "lockstep"))
         print(f"actuator-node: serving {keys.actuator} ", flush=True)
-        stop.wait()
+        # a timed wait: after SIGSTOP/SIGCONT a signal may land on a Zenoh thread, and an untimed
+        # wait in the main thread would then never see it (found by tests/test_faults.py)
+        while not stop.wait(0.5):
+            pass
         svc.close()
         log.info("stopped: %s", svc.counters)
     finally:

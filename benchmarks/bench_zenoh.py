@@ -88,8 +88,10 @@ def main(n: int = 2000) -> int:
 
         # control loop latency, measured by the bench
         neg = negs[2]
+        p.accept(neg.contract)                 # this contract's session owns the loops below
         mpc = MPC(neg.constraints, neg.rci.C, case.Q, case.R, case.horizon)
         bench = ZenohBench(session, keys, timeout=5)
+        bench.bind(p.controller_id, p.session_key)
         lat = []
         for r in range(10):
             loop = ControlLoop(mpc, model, case.reference, case.ref_index, neg.contract.u_lo, neg.contract.u_hi,

@@ -13,6 +13,10 @@ Sections (each is also a script of its own in benchmarks/):
 * ``pipeline``    negotiation + C + MPC setup per contract, every shipped case and random cascades
                   (target <= 10 s and 2 GB each)
 * ``zenoh``, ``load``  round trips over Zenoh vs a raw get(), concurrent sessions
+* ``sessions``    another client's error-set p99 while a third peer floods (target <= 50 ms), RSS growth
+* ``disclosure``  how precisely omega_n and zeta of the vehicle's actuator can be fitted from its replies
+                  (exact, rounded to 4..1 digits, with a menu), and what each setting costs in
+                  reachable setpoints
 
 Timings are wall-clock medians on this machine with BLAS pinned to one thread (as in the nodes);
 nothing here is asserted in the tests.
@@ -29,7 +33,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-SECTIONS = ("error_sets", "rci", "implicit", "mpc", "pipeline", "zenoh", "load")
+SECTIONS = ("error_sets", "rci", "implicit", "mpc", "pipeline", "zenoh", "load", "sessions", "disclosure")
 
 
 def _run(module: str, argv: list[str]) -> None:
@@ -57,7 +61,7 @@ def main(argv=None) -> int:
     print("make bench: BLAS pinned to one thread (threadpoolctl), as in both nodes\n", flush=True)
     want = set(args.only or SECTIONS)
     if args.skip_zenoh:
-        want -= {"zenoh", "load"}
+        want -= {"zenoh", "load", "sessions"}
     if args.skip_load:
         want.discard("load")
     q = args.quick
@@ -69,6 +73,8 @@ def main(argv=None) -> int:
         ("pipeline", "bench_pipeline", ["--quick"] if q else []),
         ("zenoh", "bench_zenoh", None),
         ("load", "bench_load", []),
+        ("sessions", "bench_sessions", ["--quick"] if q else []),
+        ("disclosure", "bench_disclosure", ["--quick"] if q else []),
     ]
     for name, module, margv in plan:
         if name not in want:

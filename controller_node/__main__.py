@@ -53,7 +53,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "the case ([negotiation] du_max_deg) and the nominal comparison, build C, run the MPC "
                          "against the bench, and write summary.json and Figs. 2-5. Exit status: 0 done, 2 bad "
                          "input, 3 actuator absent or not answering, 4 negotiation failed or refused (or the two "
-                         "sides hold different contracts), 5 actuator lost during a closed loop.")
+                         "sides hold different contracts, or the bench refused this controller's session), 5 "
+                         "actuator lost during a closed loop, 6 the bench broke the state sequence rules.")
     run.add_argument("--plant", required=True, metavar="CASE.toml",
                      help="the controller's case file: [plant], [constraints], [controller], [negotiation], [reference]")
     run.add_argument("--out", default="results", help="output folder (default: results)")
@@ -82,16 +83,32 @@ def build_parser() -> argparse.ArgumentParser:
 EXIT_NO_ACTUATOR = 3
 EXIT_NEGOTIATION = 4
 EXIT_ACTUATOR_LOST = 5
+EXIT_BENCH_PROTOCOL = 6
 
 
-def _stored_contract_matches(port, state_dir):
+def _channel_fingerprint(case) -> str:
+    """What a stored contract's W_x, W_u depend on, on the controller's side: the plant channel
+    (A_p, B_p) and T_s sent in every error-set request."""
+    from protocol.contract_store import fingerprint
+
+    return fingerprint(A_p=np.asarray(case.plant.A, float).tolist(), B_p=np.asarray(case.plant.B, float).tolist(),
+                       ts=float(case.ts))
+
+
+def _stored_contract_matches(port, state_dir, fp=None):
     """Restart logic: (contract record, None) to resume, (None, None) to negotiate afresh,
-    or (None, message) to refuse because the two sides hold different contracts."""
-    from protocol.contract_store import load_contract
+    or (None, message) to refuse because the two sides hold different contracts (or the stored
+    one was negotiated for another plant channel than the case's: fingerprint ``fp``)."""
+    from protocol.contract_store import ContractMismatch, clean_temp, load_contract
 
     from .remote import RemoteError
 
-    stored = load_contract(state_dir)
+    clean_temp(state_dir)
+    try:
+        stored = load_contract(state_dir, fp)
+    except ContractMismatch as exc:
+        return None, (f"{exc} (the case's plant (A_p, B_p) or T_s changed since it was negotiated); remove it "
+                      "to renegotiate")
     if stored is None:
         return None, None
     cid, content = stored
@@ -168,7 +185,8 @@ def _resume(case, port, design, rep, decl):
         raise NegotiationError("the stored contract no longer gives a non-empty C")
     if not rci.certified:
         raise NegotiationError(f"the stored contract's C is not certified (margin {rci.margin:.3g}); refusing it")
-    contract = Contract(du, rep.ts, lim.u_lo, lim.u_hi, W_x, W_u, np.array(rep.W_x_paper))
+    contract = Contract(du, rep.ts, lim.u_lo, lim.u_hi, W_x, W_u,
+                        None if rep.W_x_paper is None else np.array(rep.W_x_paper))
     neg = NegotiationResult(contract, cs, rci, (Attempt(du, W_x, W_u, True, "resumed", rci.C.n_rows,
                                                         rci.seconds, 0.0),), time.perf_counter() - t0)
     return model, neg
@@ -188,7 +206,8 @@ def cmd_run(args) -> int:
     from .loop import drive
     from .monitor import ContractMonitor
     from .negotiation import NegotiationError
-    from .remote import ActuatorLost, ActuatorUnavailable, ActuatorWatch, RemoteError, ZenohActuatorPort, ZenohBench
+    from .remote import (ActuatorLost, ActuatorUnavailable, ActuatorWatch, BenchProtocolError, RemoteError,
+                         ZenohActuatorPort, ZenohBench)
     from .report import controller_view, print_table, run_record, write_figures, write_summary
 
     log = logging.getLogger("controller_node")
@@ -229,11 +248,12 @@ def cmd_run(args) -> int:
                   f"{args.connect or 'the configured endpoints'}?)", file=sys.stderr)
             return EXIT_NO_ACTUATOR
         watch = ActuatorWatch(session, keys)
-        port = ZenohActuatorPort(session, keys, args.timeout, retries=args.retries)
+        port = ZenohActuatorPort(session, keys, args.timeout, retries=args.retries, controller_id=args.controller_id)
         bench = ZenohBench(session, keys, args.timeout, watch=watch)
         resumed = None
+        fp = _channel_fingerprint(case)
         if args.state_dir:
-            resumed, refusal = _stored_contract_matches(port, args.state_dir)
+            resumed, refusal = _stored_contract_matches(port, args.state_dir, fp)
             if refusal:
                 print(f"controller-node: error: {refusal}", file=sys.stderr)
                 return EXIT_NEGOTIATION
@@ -242,17 +262,20 @@ def cmd_run(args) -> int:
             decl = port.declare()
             if resumed is not None:
                 cid, content = resumed
-                model, neg = _resume(case, port, design, ErrorSetReply.model_validate(content), decl)
+                stored = ErrorSetReply.model_validate(content)
+                model, neg = _resume(case, port, design, stored, decl)
+                ack = port.accept_reply(stored)      # the same contract again: it opens a new session
                 events.append(f"resumed contract {cid[:12]} from {args.state_dir}")
                 log.info("resumed contract %s from %s", cid[:12], args.state_dir)
             else:
                 model, neg = negotiate_design(case, port, du, design, decl)
                 ack = port.accept(neg.contract)
-                if not ack.accepted:
-                    raise RemoteError("REFUSED", ack.message)
-                if args.state_dir:
+                if args.state_dir and ack.accepted:
                     rep = port.reply_for(neg.contract)
-                    save_contract(args.state_dir, content_hash(rep), rep.model_dump(mode="json"))
+                    save_contract(args.state_dir, content_hash(rep), rep.model_dump(mode="json"), fp)
+            if not ack.accepted:
+                raise RemoteError("REFUSED", ack.message)
+            bench.bind(args.controller_id, port.session_key)
             t_neg += time.perf_counter() - t0
             d = build_controller(case, model, neg, design)
             mon = ContractMonitor(model.sampled.A_m, model.sampled.B_m, neg.contract.W_x)
@@ -270,6 +293,12 @@ def cmd_run(args) -> int:
                       file=sys.stderr)
                 status = EXIT_ACTUATOR_LOST
                 break
+            except BenchProtocolError as exc:
+                events.append(f"{loop_id}: {exc} after {len(d.loop.records)} commands")
+                events.extend(bench.events)
+                print(f"controller-node: error: {exc}", file=sys.stderr)
+                status = EXIT_BENCH_PROTOCOL
+                break
             rep_b = bench.report(loop_id)
             mp = model.sampled.plant
             trace.update(controller_view(trace, mp.C, mp.D))
@@ -277,13 +306,17 @@ def cmd_run(args) -> int:
             if len(quantity_names) == len(truth["max_ratio_by_quantity"]):
                 truth["names"] = quantity_names
             run = run_record(design, neg, d.mpc, d.loop, trace, truth, case, d.mpc_setup_seconds)
-            run.update({"stale_states_dropped": bench.dropped, "bench_stale_commands": rep_b.stale_commands,
+            run.update({"stale_states_dropped": bench.dropped, "forged_states_dropped": bench.forged,
+                        "bench_foreign_commands": rep_b.foreign_commands,
+                        "bench_deadline_misses": rep_b.deadline_misses,
+                        "bench_stale_commands": rep_b.stale_commands,
                         "bench_missing_commands": rep_b.missing_commands,
                         "bench_contract_breaches": rep_b.contract_breaches,
                         "commands_not_applied": d.loop.commands_not_applied,
                         "contract_monitor": mon.summary(),
                         "loop_latency_median": rep_b.latency_median, "loop_latency_p99": rep_b.latency_p99})
-            events.extend(f"{loop_id}: {e}" for e in mon.events)
+            events.extend(f"{loop_id}: {e}" for e in mon.events + bench.events)
+            bench.events.clear()
             events.extend(f"{loop_id}: t={u['t']:g} s: request {u['requested']} is outside C; tracking the "
                           f"nearest reachable {u['nearest_reachable']}" for u in run["unreachable_requests"])
             if mon.breaches:

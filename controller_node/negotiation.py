@@ -13,6 +13,10 @@ adapter around the actuator's model, or the Zenoh client of the actuator service
 discloses Delta U, T_s and the plant's input channel (A_p, B_p) (eqs. (10)-(11) need
 e^{A_p t} B_p); it learns U_a and W_x, W_u, nothing else.
 
+When the actuator declares a menu (disclosure control, docs/protocol.md), step 3 chooses from it:
+the offers at the case's T_s with Delta U inside DeltaUbar, largest first, and step 7 moves to the
+next smaller offer (:func:`menu_sequence`).
+
 Two sequences for step 7: the paper's decreasing one (DeltaU_{j+1} = factor * DeltaU_j), and a
 bisection on the scale of DeltaUbar, which finds (to a relative tolerance) the largest Delta U
 that is acceptable. Acceptance is C non-empty, or, if requested, a range of equilibria
@@ -43,6 +47,7 @@ __all__ = [
     "NegotiationResult",
     "NegotiationError",
     "negotiate",
+    "menu_sequence",
 ]
 
 log = logging.getLogger(__name__)
@@ -56,6 +61,8 @@ class Declaration:
     u_max: np.ndarray
     #: the actuator's declared dc gain K_a = diag(dc_gain) (None: unit gain, the paper's assumption)
     dc_gain: np.ndarray | None = None
+    #: disclosure control: the only (T_s, du_max) pairs the actuator answers (None: any)
+    menu: tuple[tuple[float, np.ndarray], ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -202,8 +209,8 @@ def negotiate(
         idx, lo, hi = equilibria
         e_dir = model.equilibrium(int(idx), 1.0)
 
-    def evaluate(scale: float):
-        du = du_bar * scale
+    def evaluate(scale: float, du=None):
+        du = du_bar * scale if du is None else du
         ans = port.error_sets(du, sp.ts, sp.plant.A, sp.plant.B_physical)   # steps 4-5
         W_x, W_u = _check_answer(ans, n_p, m)
         wx, wu = (W_x, W_u) if robust else (None, None)
@@ -245,6 +252,17 @@ def negotiate(
                             None if ans.W_x_paper is None else np.asarray(ans.W_x_paper, float))
         return contract, cs, rci
 
+    menu = getattr(decl, "menu", None)
+    if menu is not None:                                                 # steps 3-7 over the menu
+        for du in menu_sequence(menu, sp.ts, du_bar)[:max_rounds]:
+            best = evaluate(1.0, du)
+            if best is not None:
+                break
+        if best is None:
+            raise NegotiationError(f"no acceptable contract among the {len(attempts)} offer(s) of the actuator's "
+                                   f"menu tried: {attempts[-1].reason}")
+        contract, cs, rci = best
+        return NegotiationResult(contract, cs, rci, tuple(attempts), time.perf_counter() - t0)
     scale, fail = 1.0, None
     for _ in range(max_rounds):                                          # steps 3-7
         res = evaluate(scale)
@@ -267,6 +285,21 @@ def negotiate(
                 lo_s, best = mid, res
     contract, cs, rci = best
     return NegotiationResult(contract, cs, rci, tuple(attempts), time.perf_counter() - t0)
+
+
+def menu_sequence(menu, ts: float, du_bar: np.ndarray) -> list[np.ndarray]:
+    """The offers of an actuator's menu to try, in order: those at T_s = ``ts`` (relative
+    tolerance 1e-9) whose du_max lies inside DeltaUbar, largest first (by the largest ratio
+    du_max_j / du_bar_j). Raises :class:`NegotiationError` naming what the menu offers if none fits."""
+    at_ts = [np.asarray(d, float) for t, d in menu if abs(t - ts) <= 1e-9 * max(t, ts)]
+    if not at_ts:
+        offered = ", ".join(f"{t:g}" for t in sorted({t for t, _ in menu}))
+        raise NegotiationError(f"the actuator's menu offers T_s = {offered} s only; this case samples at {ts:g} s")
+    fits = [d for d in at_ts if d.shape == du_bar.shape and np.all(d <= du_bar * (1 + 1e-9))]
+    if not fits:
+        raise NegotiationError(f"no offer of the actuator's menu at T_s = {ts:g} s lies within du_max "
+                               f"{du_bar.tolist()}; it offers {[d.tolist() for d in at_ts]}")
+    return sorted(fits, key=lambda d: -float(np.max(d / du_bar)))
 
 
 def _same_gain(a, b, m: int) -> bool:

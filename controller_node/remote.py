@@ -17,16 +17,18 @@ import numpy as np
 import zenoh
 
 from protocol import (
-    ActuatorDeclaration, BenchReport, Command, ContractAck, ContractAcceptance, ErrorReply, ErrorSetReply,
+    ActuatorDeclaration, BenchReport, Command, ContractAck, ContractAcceptance, ErrorCode, ErrorReply, ErrorSetReply,
     ErrorSetRequest, Keys, LoopStart, PlantState, ProtocolError, content_hash, decode, encode,
 )
+from protocol.auth import command_tag, request_tag, state_tag, tag_ok
+from protocol.messages import DEFAULT_CONTROLLER_ID, ContractQuery
 
 from protocol.tap import tap
 
 from .negotiation import Contract, Declaration, ErrorSetAnswer
 
-__all__ = ["ActuatorLost", "ActuatorUnavailable", "RemoteError", "ZenohActuatorPort", "ZenohBench", "query",
-           "ActuatorWatch"]
+__all__ = ["ActuatorLost", "ActuatorUnavailable", "RemoteError", "BenchProtocolError", "ZenohActuatorPort",
+           "ZenohBench", "query", "ActuatorWatch"]
 
 #: A query without a reply is retried this many times, waiting BACKOFF * 2**i between attempts.
 RETRIES = 3
@@ -41,6 +43,11 @@ class ActuatorUnavailable(RuntimeError):
 
 class ActuatorLost(ActuatorUnavailable):
     """The actuator's liveliness token went away (the node died or lost its link)."""
+
+
+class BenchProtocolError(RuntimeError):
+    """The bench sent a genuine state (its session tag checks) that breaks the sequence rules: not
+    the next k in lockstep, or k not above the last one in real time. The loop cannot go on."""
 
 
 class RemoteError(RuntimeError):
@@ -58,13 +65,17 @@ def query(session: "zenoh.Session", key: str, msg, expected, timeout: float, ret
     A get() that brings no reply within ``timeout`` (the actuator killed, frozen or cut off) is
     retried ``retries`` times with exponential backoff; then :class:`ActuatorUnavailable`. The
     bound on the total wait is (retries + 1) * timeout + backoff * (2**retries - 1). Every query
-    here is idempotent, so a retry cannot do harm. An error reply is final (no retry).
+    here is idempotent, so a retry cannot do harm. An error reply is final (no retry), except
+    ``BUSY``: the actuator's queue was full, and the request is retried after the same backoff.
     """
     payload = None if msg is None else encode(msg, revalidate=False)   # built here, hence validated
     transport = ""
     for attempt in range(retries + 1):
         if attempt:
-            log.warning("no reply on %s within %g s%s; retry %d of %d", key, timeout, transport, attempt, retries)
+            if transport == " (actuator busy)":
+                log.warning("the actuator is busy on %s; retry %d of %d", key, attempt, retries)
+            else:
+                log.warning("no reply on %s within %g s%s; retry %d of %d", key, timeout, transport, attempt, retries)
             time.sleep(backoff * 2 ** (attempt - 1))
         tap("controller", "query-out", key, payload)
         for reply in session.get(key, payload=payload, timeout=timeout):
@@ -82,6 +93,9 @@ def query(session: "zenoh.Session", key: str, msg, expected, timeout: float, ret
             except ProtocolError:
                 # not the actuator's answer: Zenoh's own (e.g. its query timeout); retried
                 transport = f" (Zenoh: {data[:60].decode('utf-8', 'replace')})"
+                break
+            if err.code is ErrorCode.BUSY and attempt < retries:
+                transport = " (actuator busy)"
                 break
             raise RemoteError(str(err.code), err.message)
     raise ActuatorUnavailable(f"no reply on {key} after {retries + 1} attempts of {timeout:g} s each "
@@ -113,8 +127,12 @@ class ActuatorWatch:
 class ZenohActuatorPort:
     """:class:`controller_node.negotiation.ActuatorPort` over Zenoh queries."""
 
-    def __init__(self, session: "zenoh.Session", keys: Keys, timeout: float = 5.0, retries: int = RETRIES):
+    def __init__(self, session: "zenoh.Session", keys: Keys, timeout: float = 5.0, retries: int = RETRIES,
+                 controller_id: str = DEFAULT_CONTROLLER_ID):
         self.session, self.keys, self.timeout, self.retries = session, keys, timeout, retries
+        self.controller_id = controller_id
+        #: the key of the session the last accepted contract opened (None before)
+        self.session_key: str | None = None
         self.replies: dict[tuple, ErrorSetReply] = {}
         self.round_trips: list[float] = []
         self._channel: tuple | None = None   # (A_p, B_p) objects and their lists, converted once
@@ -123,8 +141,9 @@ class ZenohActuatorPort:
     def declare(self) -> Declaration:
         d = query(self.session, self.keys.declaration, None, ActuatorDeclaration, self.timeout, self.retries)
         # dc_gain: K_a = diag(dc_gain), already checked by decode (m nonzero finite floats); None = unit gain
+        menu = None if d.menu is None else tuple((o.ts, np.array(o.du_max, float)) for o in d.menu)
         return Declaration(np.array(d.u_min), np.array(d.u_max),
-                           None if d.dc_gain is None else np.array(d.dc_gain, dtype=float))
+                           None if d.dc_gain is None else np.array(d.dc_gain, dtype=float), menu)
 
     def error_sets(self, du_max, ts, A_p, B_p) -> ErrorSetAnswer:
         # Plain Python on the request path: it runs once per query on a cold cache, where each
@@ -157,66 +176,127 @@ class ZenohActuatorPort:
         return self.replies[(tuple(np.asarray(contract.du_max, float).tolist()), float(contract.ts))]
 
     def current_contract(self) -> str:
-        """The id of the contract the actuator holds (RemoteError if it holds none)."""
-        ack = query(self.session, self.keys.contract_current, None, ContractAck, self.timeout, self.retries)
+        """The id of the contract the actuator holds for this controller (RemoteError if none)."""
+        msg = None if self.controller_id == DEFAULT_CONTROLLER_ID else ContractQuery(controller_id=self.controller_id)
+        ack = query(self.session, self.keys.contract_current, msg, ContractAck, self.timeout, self.retries)
         return ack.contract_id
 
     def accept(self, contract: Contract, accepted: bool = True) -> ContractAck:
-        """Tell the actuator which of its replies is the agreed contract (8)."""
+        """Tell the actuator which of its replies is the agreed contract (8); an accepted one
+        opens this controller's session (``session_key``).
+
+        If the actuator no longer knows this reply ("unknown contract id": it was restarted since
+        it sent it), the same (Delta U, T_s) is asked again and the new reply accepted, provided
+        its error sets are the same."""
         rep = self.reply_for(contract)
+        try:
+            return self.accept_reply(rep, accepted)
+        except RemoteError as exc:
+            if exc.code != "BAD_VALUE" or "unknown contract id" not in str(exc) or self._channel is None:
+                raise
+        log.info("the actuator no longer holds reply %s; asking for the same error sets again", rep.request_id)
+        self.error_sets(np.array(rep.du_max), rep.ts, self._channel[0], self._channel[1])
+        again = self.replies[(tuple(rep.du_max), rep.ts)]
+        if (again.W_x, again.W_u) != (rep.W_x, rep.W_u):
+            raise RemoteError("BAD_VALUE", "the actuator's error sets for the agreed Delta U changed between the "
+                              "negotiation and the acceptance; refusing to accept either")
+        return self.accept_reply(again, accepted)
+
+    def accept_reply(self, rep: ErrorSetReply, accepted: bool = True) -> ContractAck:
+        """Accept (or decline) the actuator's reply ``rep`` itself (e.g. a stored contract)."""
+        cid = None if self.controller_id == DEFAULT_CONTROLLER_ID else self.controller_id
         acc = ContractAcceptance(contract_id=content_hash(rep), du_max=rep.du_max, ts=rep.ts, W_x=rep.W_x,
-                                 W_u=rep.W_u, accepted=accepted)
+                                 W_u=rep.W_u, accepted=accepted, controller_id=cid, issuer_tag=rep.issuer_tag)
         ack = query(self.session, self.keys.contract, acc, ContractAck, self.timeout, self.retries)
         if ack.contract_id != acc.contract_id:
             raise RemoteError("BAD_VALUE", "contract acknowledgement names another contract")
+        if accepted and ack.accepted:
+            if ack.session_key is None:
+                raise RemoteError("BAD_VALUE", "the actuator agreed the contract but opened no session (no key)")
+            self.session_key = ack.session_key
         return ack
 
 
 class ZenohBench:
     """:class:`controller_node.loop.PlantPort` over Zenoh: commands out, plant states in.
 
-    Works with the lockstep bench (the next state comes after each command) and the real-time
-    one (a state every T_s, whatever the controller does): after sending the command for k it
-    waits for the first state of this loop with an index above k and acts only on the newest
-    one it has. States of other loops, older indices and duplicates are dropped and counted,
-    never acted on.
+    Bound to this controller's contract session (:meth:`bind`, with the key the accepted contract
+    opened): the loop start, every command and the report request carry the session's tags, and
+    only plant states tagged with the same key are acted on (:mod:`protocol.auth`). States
+    without a valid tag (another peer's, or forged) are dropped and counted (``forged``), so are
+    replays of genuine ones (``dropped``). The sequence rules are strict: in lockstep the next
+    state is for k + 1 exactly; in real time (the bench says which in its first state) for any
+    instant above k, the newest one being used. A genuine state that breaks them raises
+    :class:`BenchProtocolError`: the run stops with a non-zero exit, never quietly.
     """
 
     def __init__(self, session: "zenoh.Session", keys: Keys, timeout: float = 5.0, watch: ActuatorWatch | None = None):
         self.session, self.keys, self.timeout = session, keys, timeout
         self.watch = watch
-        self._states: "queue.Queue[PlantState]" = queue.Queue()
+        self._states: "queue.Queue[PlantState]" = queue.Queue(maxsize=1024)
         self.dropped = 0
+        self.forged = 0
+        self.events: list[str] = []
+        self.realtime: bool | None = None
         self._seq = 0
         self._last_state_seq = -1
+        self._controller_id = DEFAULT_CONTROLLER_ID
+        self._key: str | None = None
         self._sub = session.declare_subscriber(keys.plant_state, self._on_state)
-        self._pub = session.declare_publisher(keys.command, congestion_control=zenoh.CongestionControl.BLOCK)
+        # DROP: a third peer subscribed to the commands that stops reading must not stall this loop
+        self._pub = session.declare_publisher(keys.command, congestion_control=zenoh.CongestionControl.DROP,
+                                              express=True)
+
+    def bind(self, controller_id: str, session_key: str) -> None:
+        """Use the session that ``controller_id``'s accepted contract opened (its key)."""
+        self._controller_id, self._key = controller_id, session_key
 
     def _on_state(self, sample) -> None:
         data = sample.payload.to_bytes()
         tap("controller", "sub-in", sample.key_expr, data)
         try:
-            self._states.put(decode(data, PlantState))
+            self._states.put_nowait(decode(data, PlantState))
         except ProtocolError:
             self.dropped += 1
+        except queue.Full:
+            self.dropped += 1          # a flood: the loop reads the newest states only anyway
+
+    def _genuine(self, st: PlantState) -> bool:
+        key = self._key
+        ok = key is not None and tag_ok(state_tag(key, st.loop_id, st.seq, st.k, st.t, st.x_p, st.u_held), st.auth)
+        if not ok:
+            self.forged += 1
+            if self.forged <= 10:
+                self.events.append(f"dropped a plant state for loop {st.loop_id} k={st.k} without the session's "
+                                   "tag (not from the bench)")
+        return ok
 
     def _check_alive(self) -> None:
         if self.watch is not None and self.watch.lost.is_set():
             raise ActuatorLost("the actuator's liveliness token went away during the closed loop")
 
+    def _request(self, purpose: str, loop_id: str) -> LoopStart:
+        if self._key is None:
+            raise RemoteError("FORBIDDEN", "no contract session: accept a contract first (ZenohBench.bind)")
+        cid = None if self._controller_id == DEFAULT_CONTROLLER_ID else self._controller_id
+        return LoopStart(loop_id=loop_id, controller_id=cid, auth=request_tag(self._key, purpose, loop_id))
+
     def reset(self, loop_id: str) -> PlantState:
         while not self._states.empty():
             self._states.get_nowait()
         self._check_alive()
-        st = query(self.session, self.keys.bench_reset, LoopStart(loop_id=loop_id), PlantState, self.timeout,
+        st = query(self.session, self.keys.bench_reset, self._request("reset", loop_id), PlantState, self.timeout,
                    retries=0)
-        if st.loop_id != loop_id or st.k != 0:
-            raise RemoteError("BAD_VALUE", "bench reset answered for another loop")
+        if st.loop_id != loop_id or st.k != 0 or not self._genuine(st):
+            raise RemoteError("BAD_VALUE", "bench reset answered for another loop, or without the session's tag")
+        self.realtime = bool(st.realtime)
         self._last_state_seq = st.seq
         return st
 
     def apply(self, loop_id: str, k: int, u) -> PlantState:
-        data = encode(Command(loop_id=loop_id, seq=self._seq, k=k, u=np.asarray(u, float).tolist()), revalidate=False)
+        u = np.asarray(u, float).tolist()
+        auth = None if self._key is None else command_tag(self._key, loop_id, self._seq, k, u)
+        data = encode(Command(loop_id=loop_id, seq=self._seq, k=k, u=u, auth=auth), revalidate=False)
         tap("controller", "put", self.keys.command, data)
         self._pub.put(data)
         self._seq += 1
@@ -233,17 +313,28 @@ class ZenohBench:
                 st = self._states.get(timeout=min(remaining, 0.05) if newest is None else 0.0005)
             except queue.Empty:
                 continue
-            if st.loop_id != loop_id or st.k <= k or st.seq <= self._last_state_seq:
-                self.dropped += 1     # another loop's, stale, or a duplicate
+            if st.loop_id != loop_id:
+                self.dropped += 1     # another loop's
                 continue
+            if not self._genuine(st):
+                continue
+            if st.seq <= self._last_state_seq or st.k <= k:
+                self.dropped += 1     # a replay of a genuine state, or (real time) one we already passed
+                continue
+            if not self.realtime and st.k != k + 1:
+                raise BenchProtocolError(f"the lockstep bench sent k = {st.k} after the command for k = {k} "
+                                         f"(want {k + 1}); stopping the loop")
             if newest is not None:
                 self.dropped += 1     # superseded by a newer state: compute on the newest only
             newest = st
             self._last_state_seq = st.seq
+            if not self.realtime:
+                break
         return newest
 
     def report(self, loop_id: str) -> BenchReport:
-        return query(self.session, self.keys.bench_report, LoopStart(loop_id=loop_id), BenchReport, self.timeout)
+        return query(self.session, self.keys.bench_report, self._request("report", loop_id), BenchReport,
+                     self.timeout)
 
     def close(self) -> None:
         for e in (self._sub, self._pub):

@@ -54,6 +54,9 @@ MAX_INDEX = 2**63 - 1
 VIOLATION_TOL = 1e-9
 """A true value counts as a constraint violation when |value| / limit > 1 + VIOLATION_TOL."""
 
+DEFAULT_CONTROLLER_ID = "controller"
+"""The controller id a message means when it names none (``controller-node run``'s default)."""
+
 ID_PATTERN = r"^[A-Za-z0-9_-]+$"
 """Identifiers are also Zenoh key chunks, hence this small alphabet."""
 
@@ -81,6 +84,12 @@ class ErrorCode(enum.StrEnum):
     """The responder failed; details stay on its side."""
     INFEASIBLE = "INFEASIBLE"
     """The request is well formed but cannot be served (e.g. no error set)."""
+    BUSY = "BUSY"
+    """The responder's queue for this requester (or in total) is full: retry later, with backoff."""
+    FORBIDDEN = "FORBIDDEN"
+    """The request needs a contract session it does not prove (missing or wrong ``auth``)."""
+    CONFLICT = "CONFLICT"
+    """The request collides with a running loop or another controller's session."""
 
 
 # ---------------------------------------------------------------- field types
@@ -145,6 +154,18 @@ def _check_length(name: str, values: list, expected: int, what: str) -> None:
         )
 
 
+def _omit_none(data: dict, *names: str) -> dict:
+    """Leave the optional fields ``names`` out of the wire form when they are None: a message that
+    does not use them keeps the bytes (and the content hash) it had before they existed."""
+    for name in names:
+        if data.get(name, 0) is None:
+            data.pop(name)
+    return data
+
+
+Auth = Annotated[str, Strict(), StringConstraints(min_length=32, max_length=64, pattern=r"^[0-9a-f]+$")]
+"""A session credential or message tag, lowercase hex (see :mod:`protocol.auth`)."""
+
 # ------------------------------------------------------------------ messages
 
 
@@ -198,6 +219,20 @@ class ProtocolMessage(BaseModel):
         return np.array(value, dtype=np.float64)
 
 
+MAX_OFFERS = 64
+"""Most (T_s, Delta U) pairs an actuator's menu may list."""
+
+
+class Offer(BaseModel):
+    """One entry of an actuator's menu: it answers error-set requests for exactly this T_s and
+    Delta U = {|du_j| <= du_max_j} (see ``ActuatorDeclaration.menu``)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    ts: Positive
+    du_max: StepBox
+
+
 class ActuatorDeclaration(ProtocolMessage):
     """The actuator announces itself, its achievable range U_a and, if not unit, its dc gain.
 
@@ -208,6 +243,11 @@ class ActuatorDeclaration(ProtocolMessage):
     steady state u_p = K_a u, and the controller models the plant input as K_a u (B_p K_a in (5)).
     ``None`` (the default) is the paper's unit dc gain; it is then left out of the encoding
     altogether, so a unit-gain declaration has the same bytes as before the field existed.
+
+    ``menu`` (optional) is disclosure control: the only (T_s, Delta U) pairs this actuator
+    answers. A request for anything else is refused with ``BAD_VALUE``; the controller's
+    negotiation then walks down the menu instead of shrinking Delta U freely. ``None`` (default,
+    left out of the encoding): any T_s and Delta U are answered.
     """
 
     kind: Literal["actuator_declaration"] = "actuator_declaration"
@@ -217,6 +257,7 @@ class ActuatorDeclaration(ProtocolMessage):
     u_min: InputVector
     u_max: InputVector
     dc_gain: Optional[InputVector] = None
+    menu: Optional[Annotated[list["Offer"], Field(min_length=1, max_length=MAX_OFFERS)]] = None
 
     @model_validator(mode="after")
     def _check(self) -> "ActuatorDeclaration":
@@ -230,16 +271,16 @@ class ActuatorDeclaration(ProtocolMessage):
             for j, k in enumerate(self.dc_gain):
                 if k == 0.0:
                     raise _value_error(f"dc_gain[{j}] must be nonzero (K_a = diag(dc_gain) is invertible)")
+        for i, offer in enumerate(self.menu or ()):
+            _check_length(f"menu[{i}].du_max", offer.du_max, self.n_inputs, "n_inputs")
         return self
 
     @model_serializer(mode="wrap")
     def _omit_unit_gain(self, handler):
-        """Leave ``dc_gain`` out when it is None (unit gain): the wire form of a unit-gain
-        declaration, and its content hash, stay those of protocol version 1 without the field."""
-        data = handler(self)
-        if self.dc_gain is None:
-            data.pop("dc_gain", None)
-        return data
+        """Leave ``dc_gain`` out when it is None (unit gain) and ``menu`` when there is none: the
+        wire form of such a declaration, and its content hash, stay those of protocol version 1
+        without the fields."""
+        return _omit_none(handler(self), "dc_gain", "menu")
 
     @property
     def gain(self) -> np.ndarray:
@@ -290,7 +331,8 @@ class ErrorSetReply(ProtocolMessage):
     (command units). ``W_x_paper`` is the paper's looser bound (16a), for
     comparison only; ``truncation`` is the number of impulse-response terms
     summed and ``tail_bound`` bounds what the omitted tail can add (already
-    included in ``W_x`` and ``W_u``).
+    included in ``W_x`` and ``W_u``). ``issuer_tag`` is the actuator's tag on (du_max, ts, W_x,
+    W_u) (:func:`protocol.auth.issuer_tag`), which an acceptance repeats.
     """
 
     kind: Literal["error_set_reply"] = "error_set_reply"
@@ -302,6 +344,7 @@ class ErrorSetReply(ProtocolMessage):
     W_x_paper: Optional[NonNegStateVector] = None
     truncation: Annotated[int, Strict(), Field(ge=0, le=MAX_INDEX)]
     tail_bound: NonNegative
+    issuer_tag: Optional[Auth] = None
 
     @model_validator(mode="after")
     def _check(self) -> "ErrorSetReply":
@@ -309,6 +352,10 @@ class ErrorSetReply(ProtocolMessage):
         if self.W_x_paper is not None:
             _check_length("W_x_paper", self.W_x_paper, len(self.W_x), "entries of W_x")
         return self
+
+    @model_serializer(mode="wrap")
+    def _omit(self, handler):
+        return _omit_none(handler(self), "issuer_tag")
 
     def answers(self, request: ErrorSetRequest) -> bool:
         """Tell whether this reply belongs to ``request`` and fits its sizes."""
@@ -324,7 +371,10 @@ class ContractAcceptance(ProtocolMessage):
     """The controller's decision on the contract (Delta U, T_s) => (W_x, W_u).
 
     ``contract_id`` is meant to be ``protocol.codec.content_hash(reply)`` of
-    the :class:`ErrorSetReply` being decided on.
+    the :class:`ErrorSetReply` being decided on. ``controller_id`` names the controller the
+    contract is for (default ``controller``): the actuator holds one contract per controller, and
+    an accepted contract opens that controller's session (:class:`ContractAck`). ``issuer_tag``
+    is the reply's, which proves to the actuator that it declared these sets.
     """
 
     kind: Literal["contract_acceptance"] = "contract_acceptance"
@@ -334,20 +384,42 @@ class ContractAcceptance(ProtocolMessage):
     W_x: NonNegStateVector
     W_u: NonNegInputVector
     accepted: Flag
+    controller_id: Optional[Identifier] = None
+    issuer_tag: Optional[Auth] = None
 
     @model_validator(mode="after")
     def _check(self) -> "ContractAcceptance":
         _check_length("W_u", self.W_u, len(self.du_max), "entries of du_max")
         return self
 
+    @model_serializer(mode="wrap")
+    def _omit(self, handler):
+        return _omit_none(handler(self), "controller_id", "issuer_tag")
+
+    @property
+    def owner(self) -> str:
+        """The controller this contract is for (``controller`` when the field is left out)."""
+        return self.controller_id or DEFAULT_CONTROLLER_ID
+
 
 class ContractAck(ProtocolMessage):
-    """The actuator confirms (or refuses) a :class:`ContractAcceptance`."""
+    """The actuator confirms (or refuses) a :class:`ContractAcceptance`.
+
+    On an accepted contract ``session_key`` is the secret of the session it opens (64 hex
+    digits). It travels in this reply only, which Zenoh routes to the querier alone; the
+    controller proves with it that a loop start, a command or a report request is its own, and
+    checks with it that a plant state comes from the bench (:mod:`protocol.auth`).
+    """
 
     kind: Literal["contract_ack"] = "contract_ack"
     contract_id: Identifier
     accepted: Flag
     message: Text = ""
+    session_key: Optional[Auth] = None
+
+    @model_serializer(mode="wrap")
+    def _omit(self, handler):
+        return _omit_none(handler(self), "session_key")
 
 
 class PlantState(ProtocolMessage):
@@ -356,6 +428,11 @@ class PlantState(ProtocolMessage):
     ``u_held`` echoes the command that was held over the period that ended at k, i.e. v(k) =
     u(k-1) as really applied: the controller's own command, or the previous one if its command
     was lost, late or rejected (then Delta u = 0, which every contract allows).
+
+    ``auth`` tags the state with the loop's session key (:func:`protocol.auth.state_tag`), so
+    the controller acts only on states of its own bench loop. ``realtime`` is set on the state
+    at k = 0 (the reply to ``bench/reset``) only: True when the bench advances on the wall clock,
+    False in lockstep (then every state's k is exactly one more than the last).
     """
 
     kind: Literal["plant_state"] = "plant_state"
@@ -365,6 +442,12 @@ class PlantState(ProtocolMessage):
     t: Finite
     x_p: StateVector
     u_held: Optional[InputVector] = None
+    auth: Optional[Auth] = None
+    realtime: Optional[Flag] = None
+
+    @model_serializer(mode="wrap")
+    def _omit(self, handler):
+        return _omit_none(handler(self), "auth", "realtime")
 
     def as_array(self) -> np.ndarray:
         """Return ``x_p`` as a float64 array."""
@@ -372,13 +455,22 @@ class PlantState(ProtocolMessage):
 
 
 class Command(ProtocolMessage):
-    """The controller sends the command u(k) for sampling instant k."""
+    """The controller sends the command u(k) for sampling instant k.
+
+    ``auth`` tags it with the loop's session key (:func:`protocol.auth.command_tag`): the bench
+    applies only commands of the loop's owner, with ``seq`` above every one it has seen.
+    """
 
     kind: Literal["command"] = "command"
     loop_id: Identifier
     seq: Index
     k: Index
     u: InputVector
+    auth: Optional[Auth] = None
+
+    @model_serializer(mode="wrap")
+    def _omit(self, handler):
+        return _omit_none(handler(self), "auth")
 
     def as_array(self) -> np.ndarray:
         """Return ``u`` as a float64 array."""
@@ -399,10 +491,31 @@ class LoopStart(ProtocolMessage):
 
     Sent as the payload of a query on ``bench/reset`` (the reply is the :class:`PlantState` at
     k = 0, the bench at rest) or on ``bench/report`` (the reply is a :class:`BenchReport`).
+    Both need the session of ``controller_id``: ``auth`` is
+    :func:`protocol.auth.request_tag` of the purpose and the loop id under its session key.
     """
 
     kind: Literal["loop_start"] = "loop_start"
     loop_id: Identifier
+    controller_id: Optional[Identifier] = None
+    auth: Optional[Auth] = None
+
+    @model_serializer(mode="wrap")
+    def _omit(self, handler):
+        return _omit_none(handler(self), "controller_id", "auth")
+
+    @property
+    def owner(self) -> str:
+        """The controller whose session this request claims (``controller`` by default)."""
+        return self.controller_id or DEFAULT_CONTROLLER_ID
+
+
+class ContractQuery(ProtocolMessage):
+    """Which contract does the actuator hold for ``controller_id``? (payload of ``contract/current``;
+    an empty payload asks for the default controller id ``controller``)."""
+
+    kind: Literal["contract_query"] = "contract_query"
+    controller_id: Identifier
 
 
 class BenchReport(ProtocolMessage):
@@ -411,7 +524,10 @@ class BenchReport(ProtocolMessage):
     The bench stands in for the test rig of the physical system. It reports counts and maxima of
     |quantity| / limit over the run (outputs, then inputs, in the case file's order), never a
     trajectory or any value of the actuator state. Latencies are from publishing a state to
-    receiving the command for it, in seconds.
+    receiving the command for it, in seconds. ``foreign_commands`` counts commands for this
+    loop that did not carry its session's tag (another peer's) and were never applied;
+    ``deadline_misses`` counts real-time periods the bench started late by more than a tenth of
+    T_s.
     """
 
     kind: Literal["bench_report"] = "bench_report"
@@ -428,6 +544,8 @@ class BenchReport(ProtocolMessage):
     controller_lost: Flag = False
     latency_median: NonNegative = 0.0
     latency_p99: NonNegative = 0.0
+    foreign_commands: Index = 0
+    deadline_misses: Index = 0
 
 
 MESSAGE_TYPES: dict[str, type[ProtocolMessage]] = {
@@ -442,6 +560,7 @@ MESSAGE_TYPES: dict[str, type[ProtocolMessage]] = {
         Command,
         ErrorReply,
         LoopStart,
+        ContractQuery,
         BenchReport,
     )
 }
@@ -458,6 +577,7 @@ Message = Annotated[
         Command,
         ErrorReply,
         LoopStart,
+        ContractQuery,
         BenchReport,
     ],
     Field(discriminator="kind"),

@@ -57,3 +57,45 @@ def wait_alive(session, key: str, timeout: float = 10.0) -> None:
     from protocol.session import wait_for_liveliness
 
     assert wait_for_liveliness(session, key, timeout), f"no liveliness token at {key}"
+
+
+class ControllerSession:
+    """A contract session opened by hand over Zenoh, as a test's stand-in controller: one
+    error-set request for the vehicle case (du_max 0.3 degree unless given), accepted under
+    ``controller_id``; then tagged loop requests and commands (protocol.auth).
+
+    ``session`` is a Zenoh session in the test process, ``keys`` the actuator's Keys.
+    """
+
+    def __init__(self, session, keys, controller_id: str = "controller", du_max=None, case=CASE, ts=None):
+        from controller_node.case import load_case
+        from controller_node.remote import ZenohActuatorPort
+
+        c = load_case(case)
+        self.port = ZenohActuatorPort(session, keys, timeout=5.0, retries=1, controller_id=controller_id)
+        du = np.atleast_1d(np.deg2rad(0.3) if du_max is None else np.asarray(du_max, float))
+        self.port.error_sets(du, c.ts if ts is None else ts, c.plant.A, c.plant.B)
+        self.reply = self.port.replies[(tuple(du.tolist()), float(c.ts if ts is None else ts))]
+        self.ack = self.port.accept_reply(self.reply)
+        self.key = self.port.session_key
+        self.controller_id = controller_id
+
+    def loop_start(self, loop_id: str, purpose: str = "reset"):
+        from protocol import LoopStart
+        from protocol.auth import request_tag
+
+        cid = None if self.controller_id == "controller" else self.controller_id
+        return LoopStart(loop_id=loop_id, controller_id=cid, auth=request_tag(self.key, purpose, loop_id))
+
+    def command(self, loop_id: str, seq: int, k: int, u):
+        from protocol import Command
+        from protocol.auth import command_tag
+
+        u = [float(v) for v in np.atleast_1d(u)]
+        return Command(loop_id=loop_id, seq=seq, k=k, u=u, auth=command_tag(self.key, loop_id, seq, k, u))
+
+    def genuine(self, state) -> bool:
+        from protocol.auth import state_tag, tag_ok
+
+        return tag_ok(state_tag(self.key, state.loop_id, state.seq, state.k, state.t, state.x_p, state.u_held),
+                      state.auth)

@@ -22,10 +22,11 @@ from casestudy.demo import _env, free_port, start_actuator, stop
 from controller_node.monitor import ContractMonitor
 from controller_node.negotiation import negotiate
 from controller_node.plant import load_case
-from controller_node.remote import ActuatorUnavailable, ZenohActuatorPort, ZenohBench
-from protocol import Command, Keys, LoopStart, PlantState, decode, encode
+from controller_node.remote import ActuatorUnavailable, BenchProtocolError, RemoteError, ZenohActuatorPort, ZenohBench
+from protocol import Command, ContractAck, ErrorReply, Keys, LoopStart, PlantState, decode, encode
+from protocol.auth import command_tag, new_session_key, request_tag, state_tag, tag_ok
 
-from helpers import ACTUATOR, CASE, ROOT, wait_alive, zenoh_session
+from helpers import ACTUATOR, CASE, ROOT, ControllerSession, wait_alive, zenoh_session
 
 KEYS = Keys()
 SLOW = ROOT / "tests" / "data" / "slow_actuator.toml"
@@ -34,10 +35,36 @@ model = case.plant.sampled(case.ts).incremental()
 DU = np.array([np.deg2rad(0.3)])
 
 
-def controller(port: int, out, *extra, **kw) -> subprocess.Popen:
+def controller(port: int, out, *extra, env=None, **kw) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "controller_node", "run", "--plant", str(CASE), "--connect", f"tcp/127.0.0.1:{port}",
            "--listen", "tcp/127.0.0.1:0", "--out", str(out), *extra]
-    return subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+    return subprocess.Popen(cmd, env={**_env(), **(env or {})}, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, **kw)
+
+
+def ask(session, key, msg, timeout=5.0):
+    """One query: ("ok", decoded reply) or ("err", ErrorReply)."""
+    (r,) = list(session.get(key, payload=encode(msg), timeout=timeout))
+    if r.ok is not None:
+        return "ok", decode(r.ok.payload.to_bytes())
+    return "err", decode(r.err.payload.to_bytes(), ErrorReply)
+
+
+def tagged_state_ok(key, st) -> bool:
+    return tag_ok(state_tag(key, st.loop_id, st.seq, st.k, st.t, st.x_p, st.u_held), st.auth)
+
+
+def session_key_from_tap(path) -> str:
+    """The session key the controller process received in its ContractAck (read from its wire tap)."""
+    keys = []
+    for line in path.read_text().splitlines():
+        rec = json.loads(line)
+        if rec["node"] == "controller" and rec["dir"] == "reply-in" and rec["key"] == str(KEYS.contract):
+            ack = decode(bytes.fromhex(rec["payload"]), ContractAck)
+            if ack.accepted and ack.session_key:
+                keys.append(ack.session_key)
+    assert len(keys) == 1, f"expected one accepted contract in the controller's tap, got {len(keys)}"
+    return keys[0]
 
 
 class Recorder:
@@ -156,20 +183,55 @@ def test_controller_killed_during_closed_loop(actuator, tmp_path):
     obs = zenoh_session(port)
     states = Recorder(obs, KEYS.plant_state)
     events = Recorder(obs, KEYS.events, text=True)
-    ctl = controller(port, tmp_path, "--designs", "nominal")
+    tap_file = tmp_path / "controller-tap.jsonl"
+    ctl = controller(port, tmp_path, "--designs", "nominal", env={"CASCADE_WIRE_TAP": str(tap_file)})
     try:
         assert states.wait(lambda it: any(m.k >= 3 for m in it))
+        loop_id = states.items[-1].loop_id
+        # while the controller lives its loop holds the bench and its contract: another session
+        # cannot start a loop, nor can a peer accept a contract under the controller's id
+        other = ControllerSession(obs, KEYS, controller_id="observer")
+        kind, err = ask(obs, KEYS.bench_reset, other.loop_start("obs-1"))
+        assert kind == "err" and err.code == "CONFLICT", err
+        with pytest.raises(RemoteError) as exc:
+            ControllerSession(obs, KEYS)
+        assert exc.value.code == "CONFLICT"
         ctl.kill()
         ctl.wait(10)
-        assert events.wait(lambda it: any("lost during loop" in e for e in it), timeout=15)
-        loop_id = states.items[-1].loop_id
+        owner_key = session_key_from_tap(tap_file)   # what the dead controller held (test-only access)
+        assert events.wait(lambda it: any(f"controller controller lost during loop {loop_id}" in e for e in it),
+                           timeout=15)
         k_at_kill = states.items[-1].k
         time.sleep(1.0)   # the bench keeps time, holding the last command
         held = [m for m in states.items if m.k > k_at_kill + 1]
         assert held and all(m.u_held == held[0].u_held for m in held)
-        rep = decode(list(obs.get(KEYS.bench_report, payload=encode(LoopStart(loop_id=loop_id)), timeout=5))[0]
-                     .ok.payload.to_bytes())
-        assert rep.controller_lost and rep.missing_commands >= 2
+        assert all(m.loop_id == loop_id and tagged_state_ok(owner_key, m) for m in states.items)
+        # an observer cannot ask for the verdict of a loop it does not own: untagged, or tagged
+        # under a key it made up, or with a session of its own
+        for req in (LoopStart(loop_id=loop_id),
+                    LoopStart(loop_id=loop_id, controller_id="controller",
+                              auth=request_tag(new_session_key(), "report", loop_id))):
+            kind, err = ask(obs, KEYS.bench_report, req)
+            assert kind == "err" and err.code == "FORBIDDEN", err
+        kind, err = ask(obs, KEYS.bench_report, other.loop_start(loop_id, "report"))
+        assert kind == "err" and err.code == "BAD_VALUE" and "of this session" in err.message
+        # ... and its refused requests did not end the loop: the bench still steps it
+        n = len(states.items)
+        assert states.wait(lambda it: len(it) >= n + 2, timeout=5)
+        # the loop no longer holds the bench (controller_lost: it was neither reported nor idle
+        # for 60 s): the other session starts its own loop now
+        kind, st = ask(obs, KEYS.bench_reset, other.loop_start("obs-1"))
+        assert kind == "ok" and st.loop_id == "obs-1" and st.k == 0 and other.genuine(st)
+        assert not tagged_state_ok(owner_key, st)
+        # the owner's verdict (with the dead controller's key): lost, commands missing
+        kind, rep = ask(obs, KEYS.bench_report, LoopStart(loop_id=loop_id, auth=request_tag(owner_key, "report",
+                                                                                           loop_id)))
+        assert kind == "ok", rep
+        assert rep.controller_lost and rep.missing_commands >= 2 and rep.foreign_commands == 0
+        assert rep.steps >= k_at_kill + 2
+        # a controller restarted under the same id gets a new session (the lost loop blocks nothing)
+        again = ControllerSession(obs, KEYS)
+        assert again.ack.accepted and again.key not in (None, owner_key)
         # and the actuator keeps serving new negotiations
         neg = negotiate(ZenohActuatorPort(obs, KEYS, timeout=5), model, case.y_max, case.u_max, DU)
         assert not neg.rci.empty
@@ -178,6 +240,56 @@ def test_controller_killed_during_closed_loop(actuator, tmp_path):
         states.close()
         events.close()
         obs.close()
+        if ctl.poll() is None:
+            ctl.kill()
+
+
+def test_realtime_bench_counts_a_loops_periods_from_its_reset(actuator):
+    """The real-time bench's first period lasts T_s on the wall clock wherever the reset falls in
+    the schedule of the loop before: a command sent soon after the reset reply is applied."""
+    proc, port = actuator("--realtime")
+    s = zenoh_session(port)
+    arrivals = []
+    sub = s.declare_subscriber(KEYS.plant_state,
+                               lambda smp: arrivals.append((time.monotonic(), decode(smp.payload.to_bytes()))))
+    pub = s.declare_publisher(KEYS.command, express=True)
+    ts = case.ts
+
+    def wait_for(loop_id, k, timeout=5.0):
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            got = [(t, m) for t, m in list(arrivals) if m.loop_id == loop_id and m.k == k]
+            if got:
+                return got[0]
+            time.sleep(0.002)
+        raise AssertionError(f"no state k={k} of loop {loop_id}")
+
+    try:
+        wait_alive(s, KEYS.liveliness)
+        cs = ControllerSession(s, KEYS)
+        assert ask(s, KEYS.bench_reset, cs.loop_start("probe"))[0] == "ok"
+        tick, _ = wait_for("probe", 2)           # when the bench ticks (the schedule of this loop)
+        assert ask(s, KEYS.bench_report, cs.loop_start("probe", "report"))[0] == "ok"
+        for i, offset in enumerate((-0.02, 0.02)):   # reset just before, then just after, a tick of the old schedule
+            nxt = tick + ts * (int((time.monotonic() - tick) / ts) + 2)
+            time.sleep(max(0.0, nxt + offset - time.monotonic()))
+            lid = f"R{i}"
+            t0 = time.monotonic()
+            kind, st0 = ask(s, KEYS.bench_reset, cs.loop_start(lid))
+            assert kind == "ok" and st0.k == 0 and st0.realtime is True
+            time.sleep(0.04)                      # the controller computes u(0): 40 ms of 300
+            pub.put(encode(cs.command(lid, 0, 0, [0.005])))
+            t1, st1 = wait_for(lid, 1)
+            assert t1 - t0 >= 0.8 * ts, f"period 0 of {lid} lasted {t1 - t0:.3f} s on the wall clock"
+            assert st1.u_held == [0.005] and cs.genuine(st1)
+            kind, rep = ask(s, KEYS.bench_report, cs.loop_start(lid, "report"))
+            # u(0) came in time (not stale); only the periods after it, never commanded, held
+            assert kind == "ok" and rep.stale_commands == 0 and rep.missing_commands == rep.steps - 1, rep
+            tick = t1
+    finally:
+        sub.undeclare()
+        pub.undeclare()
+        s.close()
 
 
 # --- lost, duplicated, reordered and late messages ---------------------------------------------
@@ -186,68 +298,151 @@ def test_bench_drops_stale_duplicate_and_foreign_commands(actuator):
     proc, port = actuator()
     s = zenoh_session(port)
     states = Recorder(s, KEYS.plant_state)
+    events = Recorder(s, KEYS.events, text=True)
     import zenoh
 
     pub = s.declare_publisher(KEYS.command, congestion_control=zenoh.CongestionControl.BLOCK)
     try:
         wait_alive(s, KEYS.liveliness)
-        list(s.get(KEYS.bench_reset, payload=encode(LoopStart(loop_id="L")), timeout=5))
+        cs = ControllerSession(s, KEYS)
+        intruder = ControllerSession(s, KEYS, controller_id="intruder")   # a session of its own, another key
+        assert intruder.key != cs.key
+        kind, err = ask(s, KEYS.bench_reset, LoopStart(loop_id="L"))
+        assert kind == "err" and err.code == "FORBIDDEN"                  # no session, no loop
+        kind, st0 = ask(s, KEYS.bench_reset, cs.loop_start("L"))
+        assert kind == "ok" and st0.k == 0 and cs.genuine(st0)
+        kind, err = ask(s, KEYS.bench_reset, intruder.loop_start("L2"))
+        assert kind == "err" and err.code == "CONFLICT"                   # the bench runs cs's loop
 
-        def send(**kw):
-            pub.put(encode(Command(**{"loop_id": "L", "u": [0.001], **kw})))
+        def send(cmd):
+            pub.put(encode(cmd))
 
-        send(seq=5, k=0)
+        send(cs.command("L", 5, 0, [0.001]))
         assert states.wait(lambda it: len(it) == 1)
-        send(seq=5, k=0)                      # duplicate
-        send(seq=6, k=0)                      # late: the bench is at k = 1
-        send(seq=4, k=1)                      # reordered: older sequence number
-        send(seq=9, k=1, loop_id="other")     # another loop
+        assert states.items[0].k == 1 and states.items[0].u_held == [0.001] and cs.genuine(states.items[0])
+        # stale: tagged by the owner, but not for this instant or not a new sequence number
+        send(cs.command("L", 5, 0, [0.001]))                      # duplicate
+        send(cs.command("L", 6, 0, [0.004]))                      # late: the bench is at k = 1
+        send(cs.command("L", 4, 1, [0.004]))                      # reordered: older sequence number
+        send(cs.command("other", 9, 1, [0.004]))                  # another loop
+        # foreign: for this loop, this instant and a fresh seq, but without the owner's tag
+        send(Command(loop_id="L", seq=100, k=1, u=[0.004]))       # untagged
+        send(intruder.command("L", 101, 1, [0.004]))              # tagged with another session's key
+        forged = cs.command("L", 102, 1, [0.001])
+        send(forged.model_copy(update={"u": [0.004]}))            # the owner's tag on another u
         time.sleep(0.3)
         assert len(states.items) == 1
-        send(seq=7, k=1)
+        # a seq above the owner's 5 but below the foreign 100..102: the foreign ones moved nothing
+        send(cs.command("L", 7, 1, [0.002]))
         assert states.wait(lambda it: len(it) == 2)
         assert [m.k for m in states.items] == [1, 2]
-        rep = decode(list(s.get(KEYS.bench_report, payload=encode(LoopStart(loop_id="L")), timeout=5))[0]
-                     .ok.payload.to_bytes())
-        assert rep.steps == 2 and rep.stale_commands == 4
+        assert states.items[1].u_held == [0.002] and all(cs.genuine(m) for m in states.items)
+        assert not any(intruder.genuine(m) for m in states.items)
+        kind, err = ask(s, KEYS.bench_report, LoopStart(loop_id="L"))
+        assert kind == "err" and err.code == "FORBIDDEN"                  # only the owner gets the report
+        kind, err = ask(s, KEYS.bench_report, intruder.loop_start("L", "report"))
+        assert kind == "err" and err.code == "BAD_VALUE"
+        kind, rep = ask(s, KEYS.bench_report, cs.loop_start("L", "report"))
+        assert kind == "ok", rep
+        assert rep.steps == 2 and rep.stale_commands == 4 and rep.foreign_commands == 3
+        assert rep.contract_breaches == 0
+        assert events.wait(lambda it: sum("without its session's tag" in e for e in it) == 3)
+        assert proc.poll() is None
     finally:
         states.close()
+        events.close()
         pub.undeclare()
         s.close()
 
 
 def test_controller_never_computes_on_a_stale_state():
-    """ZenohBench against a fake bench in this process: only a fresh state of its loop is used."""
+    """ZenohBench against a fake bench in this process: only a fresh, genuine state of its loop is used."""
     port = free_port()
     import zenoh
 
     from protocol.session import make_config
 
+    key = new_session_key()                       # the session the fake bench and the controller share
     fake = zenoh.open(make_config(None, [f"tcp/127.0.0.1:{port}"], None))
     ctl = zenoh_session(port)
     pub = fake.declare_publisher(KEYS.plant_state, congestion_control=zenoh.CongestionControl.BLOCK)
+    mode = {"realtime": True, "tag": True, "seq": 10}
+    starts = []
+
+    def tagged(key_, **kw):
+        m = {"loop_id": "L", "t": 0.0, "x_p": [0.0, 0.0], **kw}
+        m["auth"] = state_tag(key_, m["loop_id"], m["seq"], m["k"], m["t"], m["x_p"], m.get("u_held"))
+        return PlantState(**m)
+
+    def on_reset(q):
+        with q:
+            start = decode(q.payload.to_bytes(), LoopStart)
+            starts.append(tag_ok(request_tag(key, "reset", start.loop_id), start.auth))
+            st = tagged(key, loop_id=start.loop_id, seq=mode["seq"], k=0, realtime=mode["realtime"])
+            if not mode["tag"]:
+                st = st.model_copy(update={"auth": None})
+            q.reply(q.key_expr, encode(st))
+
+    qbl = fake.declare_queryable(KEYS.bench_reset, on_reset)
+    zb = zb2 = None
     try:
         zb = ZenohBench(ctl, KEYS, timeout=2)
-        zb._last_state_seq = 10
-        time.sleep(1.0)   # let the subscription reach the publishing session
+        with pytest.raises(RemoteError, match="no contract session"):
+            zb.reset("L")                           # not bound: nothing is sent
+        assert starts == []
+        zb.bind("controller", key)
+        time.sleep(1.0)   # let the subscription and the queryable reach the other session
+        mode["tag"] = False
+        with pytest.raises(RemoteError, match="without the session's tag"):
+            zb.reset("L")                           # an untagged reset reply is not the bench's
+        mode["tag"] = True
+        first = zb.reset("L")
+        assert starts == [True, True] and first.k == 0 and zb.realtime is True
+        assert zb.forged == 1
 
-        def st(**kw):
+        def st(key_=key, **kw):
+            pub.put(encode(tagged(key_, **kw)))
+
+        def untagged(**kw):
             pub.put(encode(PlantState(**{"loop_id": "L", "t": 0.0, "x_p": [0.0, 0.0], **kw})))
 
         st(seq=11, k=0, x_p=[9.0, 9.0])            # old instant
         st(seq=12, k=1, loop_id="M")               # another loop
         st(seq=9, k=1, x_p=[8.0, 8.0])             # older sequence number (reordered)
+        untagged(seq=20, k=5, x_p=[7.0, 7.0])      # untagged, newer than all: forged
+        st(new_session_key(), seq=21, k=6, x_p=[6.0, 6.0])   # tagged under another key: forged
         st(seq=13, k=1, x_p=[0.1, 0.2])            # fresh
         st(seq=14, k=2, x_p=[0.3, 0.4])            # fresher still: the one to act on
         time.sleep(0.3)
         got = zb.apply("L", 0, [0.0])
-        assert (got.k, got.x_p) == (2, [0.3, 0.4])
-        assert zb.dropped == 4
+        # the forged states (seq 20, 21) were never taken: seq 13 and 14 still count as new
+        assert (got.k, got.x_p, got.seq) == (2, [0.3, 0.4], 14)
+        assert zb.dropped == 4 and zb.forged == 3
         st(seq=14, k=3)                             # duplicate sequence number
         with pytest.raises(ActuatorUnavailable):
             zb.apply("L", 2, [0.0])
+        assert zb.dropped == 5
         zb.close()
+
+        # lockstep: the next state is for k + 1 exactly
+        zb2 = ZenohBench(ctl, KEYS, timeout=2)
+        zb2.bind("controller", key)
+        mode.update(realtime=False, seq=30)
+        time.sleep(1.0)
+        assert zb2.reset("L").k == 0 and zb2.realtime is False
+        untagged(seq=31, k=2, x_p=[7.0, 7.0])      # untagged with a larger k: dropped, never acted on
+        st(seq=32, k=1, x_p=[0.5, 0.6])
+        time.sleep(0.3)
+        got = zb2.apply("L", 0, [0.0])
+        assert (got.k, got.x_p) == (1, [0.5, 0.6]) and zb2.forged == 1 and zb2.dropped == 0
+        st(seq=33, k=3, x_p=[0.7, 0.8])            # genuine, but k + 2: the bench broke the rules
+        with pytest.raises(BenchProtocolError, match="k = 3"):
+            zb2.apply("L", 1, [0.0])
     finally:
+        for b in (zb, zb2):
+            if b is not None:
+                b.close()
+        qbl.undeclare()
         pub.undeclare()
         ctl.close()
         fake.close()
@@ -317,19 +512,42 @@ def test_actuator_rejects_or_clamps_commands_that_breach_the_contract(actuator, 
         wait_alive(s, KEYS.liveliness)
         p = ZenohActuatorPort(s, KEYS, timeout=5)
         neg = negotiate(p, model, case.y_max, case.u_max, DU)
-        assert p.accept(neg.contract).accepted
-        list(s.get(KEYS.bench_reset, payload=encode(LoopStart(loop_id="B")), timeout=5))
-        pub.put(encode(Command(loop_id="B", seq=0, k=0, u=[0.1])))        # a step of 0.1 rad >> 0.3 deg
+        assert p.accept(neg.contract).accepted and p.session_key
+        key = p.session_key
+        # another controller's session with a contract 40 times wider, opened after the loop owner's:
+        # the check uses the contract of the loop's owner, not the newest or widest one
+        wide = ControllerSession(s, KEYS, controller_id="wide", du_max=[40 * DU[0]])
+        assert wide.reply.du_max == [40 * DU[0]]
+
+        def start(loop_id, purpose="reset"):
+            return LoopStart(loop_id=loop_id, auth=request_tag(key, purpose, loop_id))
+
+        def command(seq, k, u):
+            return Command(loop_id="B", seq=seq, k=k, u=u, auth=command_tag(key, "B", seq, k, u))
+
+        kind, _ = ask(s, KEYS.bench_reset, start("B"))
+        assert kind == "ok"
+        pub.put(encode(command(0, 0, [0.1])))        # a step of 0.1 rad >> 0.3 deg (within the wide contract)
         assert states.wait(lambda it: len(it) == 1)
         held = states.items[0].u_held[0]
         assert held == (0.0 if mode == "reject" else pytest.approx(DU[0]))
-        assert events.wait(lambda it: any("contract breach" in e for e in it))
-        pub.put(encode(Command(loop_id="B", seq=1, k=1, u=[held + 0.5 * DU[0]])))   # within the contract
+        assert events.wait(lambda it: any("contract breach in loop B at k=0" in e for e in it))
+        pub.put(encode(command(1, 1, [held + 0.5 * DU[0]])))   # within the contract
         assert states.wait(lambda it: len(it) == 2)
         assert states.items[1].u_held[0] == pytest.approx(held + 0.5 * DU[0])
-        rep = decode(list(s.get(KEYS.bench_report, payload=encode(LoopStart(loop_id="B")), timeout=5))[0]
-                     .ok.payload.to_bytes())
-        assert rep.contract_breaches == 1
+        assert all(tagged_state_ok(key, m) for m in states.items)
+        kind, rep = ask(s, KEYS.bench_report, start("B", "report"))
+        assert kind == "ok", rep
+        assert rep.contract_breaches == 1 and rep.steps == 2
+        # the wide session's own loop: the same step is within its contract, applied as sent
+        kind, _ = ask(s, KEYS.bench_reset, wide.loop_start("W"))
+        assert kind == "ok"
+        pub.put(encode(wide.command("W", 0, 0, [0.1])))
+        assert states.wait(lambda it: len(it) == 3)
+        assert states.items[2].loop_id == "W" and states.items[2].u_held == [0.1] and wide.genuine(states.items[2])
+        kind, rep_w = ask(s, KEYS.bench_report, wide.loop_start("W", "report"))
+        assert kind == "ok" and rep_w.contract_breaches == 0 and rep_w.steps == 1
+        assert sum("contract breach" in e for e in events.items) == 1
     finally:
         states.close()
         events.close()

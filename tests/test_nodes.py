@@ -105,17 +105,22 @@ def test_bad_payloads_on_every_queryable(node):
 
 
 def test_bad_commands_are_dropped_and_bench_keeps_stepping(node):
+    from helpers import ControllerSession
+
     proc, s, _ = node
-    kind, data = ask(s, KEYS.bench_reset, encode(LoopStart(loop_id="fuzz")))
+    kind, err = ask(s, KEYS.bench_reset, encode(LoopStart(loop_id="fuzz")))
+    assert kind == "err" and err.code == "FORBIDDEN"          # no session, no loop
+    cs = ControllerSession(s, KEYS)
+    kind, data = ask(s, KEYS.bench_reset, encode(cs.loop_start("fuzz")))
     assert kind == "ok" and decode(data, PlantState).k == 0
     states = []
     sub = s.declare_subscriber(KEYS.plant_state, lambda smp: states.append(decode(smp.payload.to_bytes())))
     pub = s.declare_publisher(KEYS.command)
     for junk in (b"\xc1", pack({"kind": "command"}), encode(Command(loop_id="other", seq=0, k=0, u=[0.0])),
-                 encode(Command(loop_id="fuzz", seq=0, k=7, u=[0.0])),
-                 encode(Command(loop_id="fuzz", seq=0, k=0, u=[0.0, 1.0])), b"\x00" * (MAX_PAYLOAD_BYTES + 10)):
+                 encode(cs.command("fuzz", 0, 7, [0.0])), encode(Command(loop_id="fuzz", seq=5, k=0, u=[0.01])),
+                 encode(cs.command("fuzz", 0, 0, [0.0, 1.0])), b"\x00" * (MAX_PAYLOAD_BYTES + 10)):
         pub.put(junk)
-    pub.put(encode(Command(loop_id="fuzz", seq=1, k=0, u=[0.01])))
+    pub.put(encode(cs.command("fuzz", 1, 0, [0.01])))
     import time
 
     deadline = time.monotonic() + 5
@@ -123,11 +128,13 @@ def test_bad_commands_are_dropped_and_bench_keeps_stepping(node):
         time.sleep(0.01)
     sub.undeclare()
     pub.undeclare()
-    assert [(st.loop_id, st.k) for st in states] == [("fuzz", 1)]
-    kind, data = ask(s, KEYS.bench_report, encode(LoopStart(loop_id="fuzz")))
+    assert [(st.loop_id, st.k) for st in states] == [("fuzz", 1)] and cs.genuine(states[0])
+    kind, err = ask(s, KEYS.bench_report, encode(LoopStart(loop_id="fuzz")))
+    assert kind == "err" and err.code == "FORBIDDEN"          # only the owner gets the report
+    kind, data = ask(s, KEYS.bench_report, encode(cs.loop_start("fuzz", "report")))
     assert kind == "ok"
     rep = decode(data)
-    assert rep.steps == 1 and rep.stale_commands >= 3
+    assert rep.steps == 1 and rep.stale_commands >= 2 and rep.foreign_commands == 1
     assert proc.poll() is None
 
 

@@ -58,7 +58,7 @@ def error_types(exc_info) -> list[str]:
 
 
 def test_every_message_has_kind_and_version():
-    assert len(MESSAGE_TYPES) == 10
+    assert len(MESSAGE_TYPES) == 11
     for kind, cls in MESSAGE_TYPES.items():
         assert cls.model_fields["kind"].default == kind
         assert cls.model_fields["schema_version"].default == PROTOCOL_VERSION
@@ -362,7 +362,11 @@ def test_service_declares_and_controller_decodes_the_dc_gain(monkeypatch):
     pump = ActuatorModel.from_matrices([[-4.0]], [[4.0]], [[2.5]], None, [0.0], [10.0], dc_gain=[2.5])
     keys = Keys("cascade", "pump")
     for model, want in ((unit, None), (pump, [2.5])):
-        msg = ActuatorService._on_declaration(SimpleNamespace(model=model, keys=keys), b"")
+        from actuator_node.disclosure import Disclosure
+
+        ns = SimpleNamespace(model=model, keys=keys, disclosure=Disclosure(),
+                             _u_decl=(model.u_min.tolist(), model.u_max.tolist()))
+        msg = ActuatorService._on_declaration(ns, b"")
         wire = encode(msg)
         assert msg.dc_gain == want and (b"dc_gain" in wire) == (want is not None)
         monkeypatch.setattr(remote, "query", lambda *a, _w=wire, **k: decode(_w, a[3]))
