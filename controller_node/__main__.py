@@ -59,7 +59,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="the controller's case file: [plant], [constraints], [controller], [negotiation], [reference]")
     run.add_argument("--out", default="results", help="output folder (default: results)")
     run.add_argument("--wait", type=number_arg(), default=30.0,
-                     help="seconds to wait for the actuator's liveliness token (default 30)")
+                     help="seconds to wait for the actuator's liveliness token, and for the bench while another "
+                          "controller's loop holds it (default 30)")
     run.add_argument("--timeout", type=number_arg(), default=5.0,
                      help="seconds to wait for each reply or plant state (default 5)")
     run.add_argument("--controller-id", default="controller", help="this controller's id (default: controller)")
@@ -249,7 +250,7 @@ def cmd_run(args) -> int:
             return EXIT_NO_ACTUATOR
         watch = ActuatorWatch(session, keys)
         port = ZenohActuatorPort(session, keys, args.timeout, retries=args.retries, controller_id=args.controller_id)
-        bench = ZenohBench(session, keys, args.timeout, watch=watch)
+        bench = ZenohBench(session, keys, args.timeout, watch=watch, busy_wait=args.wait)
         resumed = None
         fp = _channel_fingerprint(case)
         if args.state_dir:

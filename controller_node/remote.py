@@ -230,9 +230,12 @@ class ZenohBench:
     :class:`BenchProtocolError`: the run stops with a non-zero exit, never quietly.
     """
 
-    def __init__(self, session: "zenoh.Session", keys: Keys, timeout: float = 5.0, watch: ActuatorWatch | None = None):
+    def __init__(self, session: "zenoh.Session", keys: Keys, timeout: float = 5.0, watch: ActuatorWatch | None = None,
+                 busy_wait: float = 30.0):
         self.session, self.keys, self.timeout = session, keys, timeout
         self.watch = watch
+        #: how long :meth:`reset` waits while another controller's loop holds the bench
+        self.busy_wait = busy_wait
         self._states: "queue.Queue[PlantState]" = queue.Queue(maxsize=1024)
         self.dropped = 0
         self.forged = 0
@@ -285,8 +288,21 @@ class ZenohBench:
         while not self._states.empty():
             self._states.get_nowait()
         self._check_alive()
-        st = query(self.session, self.keys.bench_reset, self._request("reset", loop_id), PlantState, self.timeout,
-                   retries=0)
+        deadline, pause = time.monotonic() + self.busy_wait, 0.1
+        while True:
+            try:
+                st = query(self.session, self.keys.bench_reset, self._request("reset", loop_id), PlantState,
+                           self.timeout, retries=0)
+                break
+            except RemoteError as exc:
+                # another controller's loop holds the bench: wait for it (bounded), then give up loudly
+                if exc.code != "CONFLICT" or "is running loop" not in str(exc) or time.monotonic() > deadline:
+                    raise
+                log.warning("%s; waiting (up to %.1f s more)", str(exc).split(": ", 1)[-1],
+                            max(0.0, deadline - time.monotonic()))
+                time.sleep(pause)
+                pause = min(2 * pause, 2.0)
+                self._check_alive()
         if st.loop_id != loop_id or st.k != 0 or not self._genuine(st):
             raise RemoteError("BAD_VALUE", "bench reset answered for another loop, or without the session's tag")
         self.realtime = bool(st.realtime)

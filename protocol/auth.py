@@ -7,7 +7,9 @@ When the actuator accepts a contract for controller ``c`` it draws a fresh 256-b
 returns it in the :class:`~protocol.messages.ContractAck`. Zenoh routes a query's reply to the
 querier alone, so only that controller (and the actuator) learn the key; it never appears in a
 published message. Every message of the controller's bench loop then carries a tag, HMAC-SHA256
-under the key truncated to 128 bits, over an unambiguous encoding of its fields:
+keyed BLAKE2b with a 128-bit digest (RFC 7693's MAC mode: one C call, about three times faster
+than HMAC-SHA256 here, which matters on the loop's path), over an unambiguous encoding of its
+fields:
 
 * :func:`request_tag` on ``bench/reset`` and ``bench/report`` (purpose and loop id);
 * :func:`command_tag` on every :class:`~protocol.messages.Command` (loop id, seq, k, u);
@@ -26,6 +28,7 @@ import hashlib
 import hmac
 import secrets
 import struct
+from functools import lru_cache
 from typing import Iterable
 
 __all__ = ["new_session_key", "request_tag", "command_tag", "state_tag", "issuer_tag", "tag_ok", "TAG_HEX"]
@@ -39,44 +42,56 @@ def new_session_key() -> str:
     return secrets.token_hex(32)
 
 
-def _tag(key: str, parts: bytes) -> str:
-    return hmac.digest(bytes.fromhex(key), parts, hashlib.sha256)[: TAG_HEX // 2].hex()
+@lru_cache(maxsize=256)
+def _key(key: str) -> bytes:
+    return bytes.fromhex(key)
 
 
-def _floats(values: Iterable[float]) -> bytes:
-    v = list(values)
-    return struct.pack(f"<I{len(v)}d", len(v), *v)
+def _mac(key: bytes, parts: bytes) -> str:
+    return hashlib.blake2b(parts, key=key, digest_size=TAG_HEX // 2).hexdigest()
 
 
+@lru_cache(maxsize=1024)
 def _text(s: str) -> bytes:
     b = s.encode()
     return struct.pack("<I", len(b)) + b
 
 
+@lru_cache(maxsize=64)
+def _layout(fmt: str) -> struct.Struct:
+    return struct.Struct(fmt)
+
+
 def request_tag(key: str, purpose: str, loop_id: str) -> str:
     """Tag of a ``bench/reset`` (purpose ``"reset"``) or ``bench/report`` (``"report"``) request."""
-    return _tag(key, b"req" + _text(purpose) + _text(loop_id))
+    return _mac(_key(key), b"req" + _text(purpose) + _text(loop_id))
 
 
 def command_tag(key: str, loop_id: str, seq: int, k: int, u: Iterable[float]) -> str:
     """Tag of the command u(k) with sequence number ``seq`` of loop ``loop_id``."""
-    return _tag(key, b"cmd" + _text(loop_id) + struct.pack("<QQ", seq, k) + _floats(u))
+    u = list(u)
+    n = len(u)
+    return _mac(_key(key), b"cmd" + _text(loop_id) + _layout(f"<QQI{n}d").pack(seq, k, n, *u))
 
 
 def state_tag(key: str, loop_id: str, seq: int, k: int, t: float, x_p: Iterable[float],
               u_held: Iterable[float] | None) -> str:
     """Tag of the plant state x_p(k) (with its time t and the held command) of loop ``loop_id``."""
-    held = b"\x00" if u_held is None else b"\x01" + _floats(u_held)
-    return _tag(key, b"st" + _text(loop_id) + struct.pack("<QQd", seq, k, t) + _floats(x_p) + held)
+    x = list(x_p)
+    u = [] if u_held is None else list(u_held)
+    n, m = len(x), len(u)
+    fixed = _layout(f"<QQdI{n}d?I{m}d").pack(seq, k, t, n, *x, u_held is not None, m, *u)
+    return _mac(_key(key), b"st" + _text(loop_id) + fixed)
 
 
 def issuer_tag(secret: bytes, du_max, ts: float, W_x, W_u) -> str:
-    """The actuator's tag on an error-set reply: HMAC-SHA256 (128 bits) under a secret only the
-    actuator process holds, over the contract's substance (Delta U, T_s, W_x, W_u). An
-    acceptance that carries it proves that this actuator declared exactly these sets, so the
-    actuator keeps no reply in memory to check an acceptance against."""
-    parts = b"iss" + _floats(du_max) + struct.pack("<d", ts) + _floats(W_x) + _floats(W_u)
-    return hmac.digest(secret, parts, hashlib.sha256)[: TAG_HEX // 2].hex()
+    """The actuator's tag on an error-set reply, under a secret only the actuator process holds,
+    over the contract's substance (Delta U, T_s, W_x, W_u). An acceptance that carries it proves
+    that this actuator declared exactly these sets, so the actuator keeps no reply in memory to
+    check an acceptance against."""
+    du, wx, wu = list(du_max), list(W_x), list(W_u)
+    parts = struct.pack(f"<I{len(du)}ddI{len(wx)}dI{len(wu)}d", len(du), *du, ts, len(wx), *wx, len(wu), *wu)
+    return _mac(secret, b"iss" + parts)
 
 
 def tag_ok(expected: str, got: str | None) -> bool:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import math
 import re
 import reprlib
 from typing import Any, Optional, Union
@@ -21,6 +22,9 @@ from pydantic import ValidationError
 from .messages import (
     ID_PATTERN,
     MAX_ID_LENGTH,
+    MAX_INDEX,
+    MAX_INPUTS,
+    MAX_STATES,
     MAX_TEXT_LENGTH,
     MESSAGE_TYPES,
     PROTOCOL_VERSION,
@@ -256,6 +260,9 @@ def _decode(payload: Any, allowed: Optional[tuple[str, ...]]) -> ProtocolMessage
             f"expected {' or '.join(allowed)}, got {kind}",
             request_id,
         )
+    fast = _HOT.get(kind)
+    if fast is not None and fast(data):
+        return cls.model_construct(**data)
 
     try:
         return cls.model_validate(data)
@@ -284,8 +291,55 @@ def _unpack(payload: Union[bytes, bytearray, memoryview]) -> Any:
         ) from None
 
 
+# ------------------------------------------------------- the loop's fast path
+#
+# A plant state and a command cross once per sampling period, on the loop's latency path, where
+# pydantic's validation is a third of the controller's in-callback time. These checks accept a
+# strict SUBSET of what the models accept (exact types, no coercion, every bound of the field
+# types), so a message they pass is one pydantic would build with the same values; anything else,
+# valid or not, goes the full way (and gets pydantic's typed error). tests/test_codec.py checks
+# the agreement on every field.
+
+_HEX_AUTH = re.compile(r"[0-9a-f]{32,64}")   # fullmatch: "$" would also match before a trailing newline
+
+
+def _floats(v, lo: int, hi: int) -> bool:
+    return (type(v) is list and lo <= len(v) <= hi
+            and all(type(x) is float and math.isfinite(x) for x in v))
+
+
+def _index(v) -> bool:
+    return type(v) is int and 0 <= v <= MAX_INDEX
+
+
+def _auth(v) -> bool:
+    return v is None or (type(v) is str and _HEX_AUTH.fullmatch(v) is not None)
+
+
+_STATE_KEYS = frozenset({"schema_version", "kind", "loop_id", "seq", "k", "t", "x_p", "u_held", "auth", "realtime"})
+_COMMAND_KEYS = frozenset({"schema_version", "kind", "loop_id", "seq", "k", "u", "auth"})
+
+
+def _fast_state(d: dict) -> bool:
+    return (d.keys() <= _STATE_KEYS and type(d.get("loop_id")) is str and _is_identifier(d["loop_id"])
+            and _index(d.get("seq")) and _index(d.get("k")) and type(d.get("t")) is float and math.isfinite(d["t"])
+            and _floats(d.get("x_p"), 1, MAX_STATES)
+            and (d.get("u_held") is None or _floats(d["u_held"], 1, MAX_INPUTS))
+            and _auth(d.get("auth")) and (d.get("realtime") is None or type(d["realtime"]) is bool))
+
+
+def _fast_command(d: dict) -> bool:
+    return (d.keys() <= _COMMAND_KEYS and type(d.get("loop_id")) is str and _is_identifier(d["loop_id"])
+            and _index(d.get("seq")) and _index(d.get("k")) and _floats(d.get("u"), 1, MAX_INPUTS)
+            and _auth(d.get("auth")))
+
+
+_HOT = {"plant_state": _fast_state, "command": _fast_command}
+
+
 def _is_identifier(value: str) -> bool:
-    return 0 < len(value) <= MAX_ID_LENGTH and _ID_RE.match(value) is not None
+    # fullmatch: ID_PATTERN ends in "$", which in Python also matches before a trailing newline
+    return 0 < len(value) <= MAX_ID_LENGTH and _ID_RE.fullmatch(value) is not None
 
 
 def _field_path(loc: tuple) -> str:

@@ -70,7 +70,7 @@ def check_id(value: str, what: str = "id") -> str:
     """
     if not isinstance(value, str) or not value:
         raise ValueError(f"{what} must be a non-empty string, got {value!r}")
-    if len(value) > MAX_ID_LENGTH or not _ID_RE.match(value):
+    if len(value) > MAX_ID_LENGTH or not _ID_RE.fullmatch(value):
         raise ValueError(
             f"{what} {value!r} must be 1 to {MAX_ID_LENGTH} characters "
             "from A-Z, a-z, 0-9, '_' and '-'"

@@ -53,6 +53,52 @@ def zenoh_session(connect_port: int):
     return zenoh.open(make_config(None, ["tcp/127.0.0.1:0"], [f"tcp/127.0.0.1:{connect_port}"]))
 
 
+def ask(session, key, payload: bytes, timeout=5.0):
+    """One query that must get exactly one reply: ("ok", payload bytes) or ("err", ErrorReply)."""
+    from protocol import ErrorReply, decode
+
+    replies = list(session.get(key, payload=payload, timeout=timeout))
+    assert len(replies) == 1, f"expected exactly one reply on {key}, got {len(replies)}"
+    r = replies[0]
+    if r.ok is not None:
+        return "ok", r.ok.payload.to_bytes()
+    return "err", decode(r.err.payload.to_bytes(), ErrorReply)
+
+
+def _actuator_factory():
+    import pytest
+
+    @pytest.fixture
+    def actuator():
+        """Factory: start an actuator-node (vehicle case) with extra flags; all stopped at teardown."""
+        import os
+        import signal
+
+        from casestudy.demo import free_port, start_actuator, stop
+
+        procs = []
+
+        def start(*extra, port=None, model=ACTUATOR):
+            port = port or free_port()
+            p = start_actuator(port, model, CASE, extra=list(extra))
+            procs.append(p)
+            return p, port
+
+        yield start
+        for p in procs:
+            if p.poll() is None:
+                try:
+                    os.kill(p.pid, signal.SIGCONT)
+                except ProcessLookupError:
+                    pass
+                stop(p)
+
+    return actuator
+
+
+actuator = _actuator_factory()
+
+
 def wait_alive(session, key: str, timeout: float = 10.0) -> None:
     from protocol.session import wait_for_liveliness
 

@@ -432,3 +432,50 @@ def test_importable_without_zenoh():
         "assert 'zenoh' not in [m.split('.')[0] for m in sys.modules if sys.modules[m]]\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+# --- the loop's fast path: it must agree with the full validation ------------------------------
+
+def test_fast_path_for_states_and_commands_agrees_with_pydantic(monkeypatch):
+    """decode() skips pydantic for a plant state or command whose fields are exactly of the
+    accepted types; every variant below (valid or not) must give what the full validation gives."""
+    import copy
+
+    from protocol import Command, PlantState, codec
+    from protocol.codec import _decode
+
+    def outcome(payload):
+        try:
+            return "ok", _decode(payload, None).model_dump()
+        except ProtocolError as exc:
+            return "err", exc.code
+
+    good_state = {"schema_version": 1, "kind": "plant_state", "loop_id": "L-1", "seq": 3, "k": 3, "t": 0.9,
+                  "x_p": [0.1, -0.2], "u_held": [0.01], "auth": "ab" * 16, "realtime": False}
+    good_cmd = {"schema_version": 1, "kind": "command", "loop_id": "L-1", "seq": 3, "k": 3, "u": [0.01],
+                "auth": "cd" * 16}
+    bad_values = [None, True, 1, -1, 2**63, 1.0, math.nan, math.inf, "x", "", "L 1", "A" * 65, [], [1.0] * 51,
+                  [1], [math.nan], [True], ["1.0"], "AB" * 16, "ab" * 15, "ab" * 33, {"a": 1},
+                  "L-1\n", "ab" * 16 + "\n", "\nL"]
+    for good, cls in ((good_state, PlantState), (good_cmd, Command)):
+        variants = [good]
+        for key in list(good) + ["extra"]:
+            drop = copy.deepcopy(good)
+            drop.pop(key, None)
+            variants.append(drop)
+            for v in bad_values:
+                var = copy.deepcopy(good)
+                var[key] = v
+                variants.append(var)
+        hot = dict(codec._HOT)
+        fast_taken = 0
+        for var in variants:
+            payload = msgpack.packb(var, use_bin_type=True)
+            fast = outcome(payload)
+            monkeypatch.setattr(codec, "_HOT", {})
+            full = outcome(payload)
+            monkeypatch.setattr(codec, "_HOT", hot)
+            assert fast == full, var
+            fast_taken += fast[0] == "ok" and hot[var.get("kind", cls.model_fields["kind"].default)](var) \
+                if isinstance(var.get("kind"), str) and var.get("kind") in hot else 0
+        assert fast_taken >= 5        # the fast path did run, on the valid variants

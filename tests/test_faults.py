@@ -26,7 +26,7 @@ from controller_node.remote import ActuatorUnavailable, BenchProtocolError, Remo
 from protocol import Command, ContractAck, ErrorReply, Keys, LoopStart, PlantState, decode, encode
 from protocol.auth import command_tag, new_session_key, request_tag, state_tag, tag_ok
 
-from helpers import ACTUATOR, CASE, ROOT, ControllerSession, wait_alive, zenoh_session
+from helpers import ACTUATOR, CASE, ROOT, ControllerSession, actuator, wait_alive, zenoh_session  # noqa: F401 (fixture)
 
 KEYS = Keys()
 SLOW = ROOT / "tests" / "data" / "slow_actuator.toml"
@@ -88,27 +88,6 @@ class Recorder:
 
     def close(self):
         self.sub.undeclare()
-
-
-@pytest.fixture
-def actuator(request):
-    """Factory: start an actuator-node with extra flags; all are stopped at teardown."""
-    procs = []
-
-    def start(*extra, port=None):
-        port = port or free_port()
-        p = start_actuator(port, ACTUATOR, CASE, extra=list(extra))
-        procs.append(p)
-        return p, port
-
-    yield start
-    for p in procs:
-        if p.poll() is None:
-            try:
-                os.kill(p.pid, signal.SIGCONT)
-            except ProcessLookupError:
-                pass
-            stop(p)
 
 
 # --- negotiation faults ------------------------------------------------------------------------

@@ -13,11 +13,11 @@ import pytest
 
 from casestudy.demo import _env, free_port, start_actuator, stop
 from protocol import (
-    Command, ErrorReply, ErrorSetReply, ErrorSetRequest, Keys, LoopStart, PlantState, decode, encode,
+    Command, ErrorSetReply, ErrorSetRequest, Keys, LoopStart, PlantState, decode, encode,
 )
 from protocol.codec import MAX_PAYLOAD_BYTES
 
-from helpers import ACTUATOR, CASE, wait_alive, zenoh_session
+from helpers import ACTUATOR, CASE, ask, wait_alive, zenoh_session
 
 KEYS = Keys()
 
@@ -31,15 +31,6 @@ def node():
     yield proc, s, port
     s.close()
     assert stop(proc) == 0, "actuator-node did not stop cleanly on SIGTERM"
-
-
-def ask(session, key, payload: bytes, timeout=5.0):
-    replies = list(session.get(key, payload=payload, timeout=timeout))
-    assert len(replies) == 1, f"expected exactly one reply on {key}, got {len(replies)}"
-    r = replies[0]
-    if r.ok is not None:
-        return "ok", r.ok.payload.to_bytes()
-    return "err", decode(r.err.payload.to_bytes(), ErrorReply)
 
 
 def good_request(**over) -> dict:

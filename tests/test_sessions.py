@@ -27,45 +27,20 @@ import time
 import numpy as np
 import pytest
 
-from casestudy.demo import _env, free_port, start_actuator, stop
-from protocol import ContractAcceptance, ErrorReply, Keys, LoopStart, PlantState, content_hash, decode, encode
+from casestudy.demo import _env, start_actuator, stop
+from protocol import ContractAcceptance, Keys, LoopStart, PlantState, content_hash, decode, encode
 from protocol.auth import new_session_key, state_tag
 
-from helpers import ACTUATOR, CASE, ROOT, ControllerSession, wait_alive, zenoh_session
+from helpers import CASE, ROOT, ControllerSession, actuator, ask, wait_alive, zenoh_session  # noqa: F401
 
 KEYS = Keys()
 SLOW = ROOT / "tests" / "data" / "slow_actuator.toml"
-
-
-def ask(s, key, payload, timeout=5.0):
-    replies = list(s.get(key, payload=payload, timeout=timeout))
-    assert len(replies) == 1, f"{key}: {len(replies)} replies"
-    r = replies[0]
-    if r.ok is not None:
-        return "ok", r.ok.payload.to_bytes()
-    return "err", decode(r.err.payload.to_bytes(), ErrorReply)
 
 
 def controller(port: int, out, *extra) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "controller_node", "run", "--plant", str(CASE), "--connect", f"tcp/127.0.0.1:{port}",
            "--listen", "tcp/127.0.0.1:0", "--out", str(out), *extra]
     return subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-
-
-@pytest.fixture
-def actuator():
-    procs = []
-
-    def start(*extra, port=None, model=ACTUATOR):
-        port = port or free_port()
-        p = start_actuator(port, model, CASE, extra=list(extra))
-        procs.append(p)
-        return p, port
-
-    yield start
-    for p in procs:
-        if p.poll() is None:
-            stop(p)
 
 
 def _rss_mb(pid: int) -> float:
@@ -405,3 +380,18 @@ def test_no_refusal_quotes_a_number_derived_from_the_private_model(actuator):
                 assert all(abs(x / d - 1) > 0.01 for d in derived if d > 0), (err.message, tok)
         s.close()
     assert seen == len(free) + len(menu)
+
+
+def test_two_controllers_share_one_bench_in_turn(actuator, tmp_path):
+    """Two `controller-node run` with different ids on one lockstep actuator at once: each holds
+    its own contract; the one that finds the bench busy waits for the other's loop, then runs.
+    Both finish with exit 0 and no violations, each loop checked against its own contract."""
+    proc, port = actuator()
+    a = controller(port, tmp_path / "a", "--controller-id", "oem-a", "--designs", "robust", "--contract-deg", "0.1")
+    b = controller(port, tmp_path / "b", "--controller-id", "oem-b", "--designs", "robust", "--contract-deg", "0.5")
+    outs = [p.communicate(timeout=180) for p in (a, b)]
+    assert a.returncode == 0 and b.returncode == 0, [o[1][-800:] for o in outs]
+    for name, du in (("a", 0.1), ("b", 0.5)):
+        (run,) = json.loads((tmp_path / name / "summary.json").read_text())["runs"]
+        assert run["violations"] == 0 and run["bench_contract_breaches"] == 0 and run["bench_foreign_commands"] == 0
+        assert abs(np.rad2deg(run["du_max"][0] if isinstance(run["du_max"], list) else run["du_max"]) - du) < 1e-9
