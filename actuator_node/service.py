@@ -26,6 +26,8 @@ and everything a peer can make grow is bounded by bytes. State and event publish
 they drop for a subscriber that stops reading (congestion control DROP) and run outside every
 lock, so the real-time bench keeps its period whatever any subscriber does.
 
+The bench half (loops, commands, the real-time ticker) is :mod:`actuator_node.bench_service`.
+
 A bad request never crashes the node: it gets ``reply_err`` with an :class:`ErrorReply` whose code
 says what was wrong, and the node keeps serving. No actuator parameter or state is ever put on the
 wire, except the declared dc gain and menu (public, part of the declaration; docs/protocol.md).
@@ -47,11 +49,10 @@ import numpy as np
 import zenoh
 
 from protocol import (
-    MAX_PAYLOAD_BYTES, ActuatorDeclaration, BenchReport, Command, ContractAck, ContractAcceptance, ErrorCode,
-    ErrorReply, ErrorSetReply, ErrorSetRequest, Keys, LoopStart, PlantState, ProtocolError, decode,
-    encode,
+    MAX_PAYLOAD_BYTES, ActuatorDeclaration, ContractAck, ContractAcceptance, ErrorCode, ErrorReply, ErrorSetReply,
+    ErrorSetRequest, Keys, ProtocolError, decode, encode,
 )
-from protocol.auth import command_tag, issuer_tag, new_session_key, request_tag, tag_ok
+from protocol.auth import issuer_tag, new_session_key, tag_ok
 from protocol.config import ConfigError
 from protocol.contract_store import ContractMismatch, clean_temp, contract_file, fingerprint, load_contract, save_contract
 from protocol.messages import ContractQuery, Offer
@@ -59,6 +60,7 @@ from protocol.tap import tap
 
 from .bench import BenchCase
 from .bench_loop import BenchLoop, Session
+from .bench_service import LOOP_IDLE_SECONDS, LOOPS_KEPT, BenchQueryables  # noqa: F401 (re-exported)
 from .disclosure import Disclosure
 from .error_sets import MAX_HORIZON, ROUNDOFF_INFLATION, TAIL_ABS_TOL, TAIL_REL_TOL, check_request, error_gains
 from .model import ActuatorModel
@@ -73,8 +75,6 @@ QUEUE_PER_CLIENT = 4           # error-set requests waiting, per requester
 QUEUE_ITEMS = 64               # ... and in total
 QUEUE_BYTES = 4 << 20          # ... in bytes (payloads)
 SESSIONS_KEPT = 64             # contract sessions held (an idle one goes first)
-LOOPS_KEPT = 16                # loops whose reports can still be asked for
-LOOP_IDLE_SECONDS = 60.0       # a loop without a command of its owner for this long no longer blocks the bench
 EVENTS_PER_SECOND = 20         # events about refused peers, at most (the rest are counted only)
 
 
@@ -116,7 +116,7 @@ def _channel_key(req: ErrorSetRequest) -> bytes:
     return h.digest()
 
 
-class ActuatorService:
+class ActuatorService(BenchQueryables):
     """Declare the Zenoh entities of the actuator node on ``session``; :meth:`close` undeclares."""
 
     def __init__(self, session: "zenoh.Session", keys: Keys, model: ActuatorModel,
@@ -433,209 +433,6 @@ class ActuatorService:
             # no key: the controller accepts it again to open a session
             self._sessions[owner] = Session(owner, content, cid, None)
             log.info("resumed contract %s of controller %s from %s", cid[:12], owner, self.state_dir)
-
-    # bench --------------------------------------------------------------------------------------
-    def _running(self, loop: BenchLoop | None) -> bool:
-        """A loop blocks the bench (and its owner's contract) until its report is asked for, its
-        controller is lost, or its owner has not commanded it for LOOP_IDLE_SECONDS."""
-        return (loop is not None and not loop.ended and not loop.controller_lost
-                and time.monotonic() - loop.last_activity < LOOP_IDLE_SECONDS)
-
-    def _session_for(self, start: LoopStart, purpose: str) -> Session:
-        sess = self._sessions.get(start.owner)
-        if sess is None or sess.key is None or not tag_ok(request_tag(sess.key, purpose, start.loop_id), start.auth):
-            self.counters["forbidden"] += 1
-            self._event(f"refused a bench/{purpose} for loop {start.loop_id} claiming controller {start.owner}: "
-                        "no valid session tag", peer=True)
-            raise ProtocolError(ErrorCode.FORBIDDEN, f"bench/{purpose} needs the session of controller "
-                                f"{start.owner!r}: accept a contract first and tag the request with its key "
-                                "(protocol.auth.request_tag)")
-        return sess
-
-    def _on_reset(self, payload: bytes) -> PlantState:
-        start = decode(payload, LoopStart)
-        with self._lock:
-            sess = self._session_for(start, "reset")
-            cur = self._current
-            if self._running(cur) and cur.owner is not sess:
-                self.counters["conflicts"] += 1
-                raise ProtocolError(ErrorCode.CONFLICT, f"the bench is running loop {cur.loop_id!r} of controller "
-                                    f"{cur.owner.controller_id!r}; try again when it has ended")
-            known = self._loops.get(start.loop_id)
-            if known is not None and known.owner is not sess:
-                self.counters["conflicts"] += 1
-                raise ProtocolError(ErrorCode.CONFLICT, f"loop id {start.loop_id!r} belongs to another session; "
-                                    "use a new loop id")
-            if cur is not None and cur.owner is sess:
-                cur.ended = True          # the owner restarts: its previous loop is over
-            loop = BenchLoop(start.loop_id, self.bench_case, self.truth, self.substeps, sess, self.realtime)
-            self._loops[start.loop_id] = loop
-            self._loops.move_to_end(start.loop_id)
-            while len(self._loops) > LOOPS_KEPT:
-                self._loops.popitem(last=False)
-            sess.loop = loop
-            self._current = loop
-            msg = loop.state(first=True)
-            loop.published_at = time.perf_counter()
-        self._event(f"bench loop {start.loop_id} of {sess.controller_id} started "
-                    f"({'real time' if self.realtime else 'lockstep'})")
-        return msg
-
-    def _on_report(self, payload: bytes) -> BenchReport:
-        start = decode(payload, LoopStart)
-        with self._lock:
-            sess = self._session_for(start, "report")
-            loop = self._loops.get(start.loop_id)
-            if loop is None or loop.owner is not sess:
-                raise ProtocolError(ErrorCode.BAD_VALUE, f"no bench loop {start.loop_id!r} of this session")
-            loop.ended = True             # the owner has its verdict: the bench is free again
-            return loop.report()
-
-    def _on_command(self, sample) -> None:
-        data = sample.payload.to_bytes() if len(sample.payload) <= MAX_PAYLOAD_BYTES else b""
-        tap("actuator", "sub-in", sample.key_expr, data)
-        try:
-            cmd = decode(data, Command)
-        except ProtocolError as exc:
-            self.counters["errors"] += 1
-            self._event(f"dropped a malformed command: {exc.code}", peer=True)
-            return
-        except Exception:
-            log.exception("dropped a command")
-            return
-        event = msg = None
-        peer = False
-        with self._lock:
-            loop = self._current
-            if loop is None or loop.ended or cmd.loop_id != loop.loop_id:
-                if loop is not None:
-                    loop.stale += 1          # another loop's (or none running): never applied
-                return
-            key = loop.owner.key
-            if key is None or not tag_ok(command_tag(key, cmd.loop_id, cmd.seq, cmd.k, cmd.u), cmd.auth):
-                loop.foreign += 1            # not the owner's: counted, and it touches nothing
-                self.counters["foreign_commands"] += 1
-                event, peer = f"dropped a command for loop {loop.loop_id} without its session's tag", True
-            elif cmd.k != loop.bench.k or cmd.seq <= loop.last_cmd_seq:
-                loop.stale += 1              # another instant, or a duplicate/replay: never applied
-            else:
-                u = cmd.as_array()
-                if u.shape != (self.model.m,):
-                    loop.stale += 1
-                    event = f"dropped a command with {u.size} entries (want {self.model.m})"
-                else:
-                    loop.last_cmd_seq = cmd.seq
-                    loop.last_activity = time.monotonic()
-                    self.counters["commands"] += 1
-                    loop.latency(time.perf_counter() - loop.published_at)
-                    u, event = self._check_contract(loop, u)
-                    if self.realtime:
-                        loop.pending = u
-                    else:
-                        loop.advance(u)
-                        msg = loop.state()
-                        loop.published_at = time.perf_counter()
-        if msg is not None:                  # publish outside the lock
-            self._publish_state(msg)
-        if event is not None:
-            self._event(event, peer=peer)
-
-    def _check_contract(self, loop: BenchLoop, u: np.ndarray) -> tuple[np.ndarray, str | None]:
-        """Assume-guarantee at run time: the command must lie in U_a and step within the loop's
-        contract Delta U. A breach is counted and reported (the event text is returned, to be
-        published outside the lock); it is rejected (the last command is held, Delta u = 0) or
-        clamped into the contract, as configured."""
-        lo, hi = self.model.u_min, self.model.u_max
-        du_max = loop.owner.du_max
-        du = u - loop.last_u
-        bad_range = np.any(u < lo - 1e-12) or np.any(u > hi + 1e-12)
-        bad_step = np.any(np.abs(du) > du_max * (1 + 1e-9) + 1e-15)
-        if not (bad_range or bad_step):
-            return u, None
-        loop.breaches += 1
-        what = "outside U_a" if bad_range else f"step {np.abs(du).max():.3g} > Delta u_max"
-        if self.on_breach == "clamp":
-            fixed = np.clip(loop.last_u + np.clip(du, -du_max, du_max), lo, hi)
-            return fixed, f"contract breach in loop {loop.loop_id} at k={loop.bench.k}: command {what}; clamped"
-        return loop.last_u.copy(), (f"contract breach in loop {loop.loop_id} at k={loop.bench.k}: command {what}; "
-                                    "rejected, holding the last command")
-
-    def _on_controller_liveliness(self, sample) -> None:
-        """A controller token went away: if it names the running loop's owner, confirm (another
-        session may hold a token under the same id) and mark the loop ``controller_lost``."""
-        if sample.kind != zenoh.SampleKind.DELETE:
-            return
-        cid = str(sample.key_expr).split("/")[-2]
-        with self._lock:
-            loop = self._current
-            mine = (loop is not None and not loop.ended and loop.owner.controller_id == cid and loop.monitor.steps > 0
-                    and not loop.confirming)
-            if mine:
-                loop.confirming = True       # one check at a time: a flapping token cannot spawn threads
-        if mine:
-            threading.Thread(target=self._confirm_lost, args=(loop, str(sample.key_expr)), daemon=True).start()
-
-    def _confirm_lost(self, loop: BenchLoop, key: str) -> None:
-        try:
-            alive = any(r.ok is not None for r in self.session.liveliness().get(key, timeout=0.5))
-        except Exception:
-            alive = False
-        finally:
-            loop.confirming = False
-        if alive:
-            self._event(f"a token {key} went away, but controller {loop.owner.controller_id} still holds one", peer=True)
-            return
-        with self._lock:
-            loop.controller_lost = True
-        self._event(f"controller {loop.owner.controller_id} lost during loop {loop.loop_id} at k={loop.bench.k}: "
-                    "holding the last command")
-
-    def _tick(self) -> None:
-        """The real-time bench: one period every T_s on the monotonic clock. A period that starts
-        more than T_s / 10 late is a deadline miss; periods missed altogether (the process was
-        stopped) are simulated with the held command and only the newest state is published, so
-        a stall never turns into a burst. A loop's periods count from its reset (when its state
-        at k = 0 was sent), not from the schedule of the loop before: the first period lasts T_s
-        on the wall clock as well."""
-        ts = self.bench_case.ts
-        next_t = time.monotonic() + ts
-        ticking = None                     # the loop that next_t is the schedule of
-        while not self._stop.wait(max(0.0, next_t - time.monotonic())):
-            late = time.monotonic() - next_t
-            msg = None
-            with self._lock:
-                loop = self._current
-                if loop is not None and not loop.ended and loop is not ticking:
-                    ticking = loop         # a new loop: its first period ends T_s after its reset
-                    late -= loop.started + ts - next_t
-                    next_t = loop.started + ts
-                    if late < 0:
-                        continue
-                periods = 1 + max(0, int(late // ts))
-                next_t += periods * ts
-                if loop is None or loop.ended:
-                    continue
-                if late > 0.1 * ts:
-                    loop.deadline_misses += periods
-                for i in range(periods):
-                    if loop.pending is None:
-                        loop.missing += 1
-                        u = loop.last_u            # hold the last command
-                    else:
-                        u = loop.pending
-                    loop.pending = None
-                    loop.advance(u)
-                msg = loop.state()
-                loop.published_at = time.perf_counter()
-            self._publish_state(msg)
-
-    def _publish_state(self, msg: PlantState) -> None:
-        data = encode(msg, revalidate=False)
-        tap("actuator", "put", self.keys.plant_state, data)
-        try:
-            self._state_pub.put(data)
-        except Exception:
-            log.exception("could not publish a plant state")
 
     def close(self) -> None:
         self._stop.set()
