@@ -436,3 +436,44 @@ def test_no_private_key_is_in_the_repository():
     hits = [str(f.relative_to(ROOT)) for f in files
             if f.is_file() and f.stat().st_size < 1_000_000 and pem.search(f.read_bytes())]
     assert hits == []
+
+
+def test_a_second_allowed_controller_cannot_swap_the_running_contract(pki, actuator, controller_config, compose,
+                                                                      tmp_path):
+    """Issue 8 under TLS: while ``controller-node run`` drives a robust 0.5 degree loop, a second
+    session with a valid CN=controller certificate keeps accepting 0.1 degree contracts under its own
+    controller id (before contract sessions, such an acceptance made the bench reject 32 of 34 of
+    the first controller's commands). Now each controller holds its own contract: the loop finishes
+    with no breach, no rejected command and no violation."""
+    from controller_node.remote import RemoteError
+
+    from helpers import ControllerSession
+
+    cmd = th.rehearse("controller", compose["services"]["controller"], pki / "ca", tmp_path)
+    cmd += ["--connect", actuator.connect, "--designs", "robust", "--contract-deg", "0.5", "--wait", "10"]
+    out = Path(cmd[cmd.index("--out") + 1])
+    stop = threading.Event()
+    accepted, refused = [0], [0]
+    with open_as(controller_config, actuator.connect) as second:
+        wait_alive(second, KEYS.liveliness, 10)
+
+        def swap():
+            while not stop.is_set():
+                try:
+                    ControllerSession(second, KEYS, "controller-2", du_max=[float(np.deg2rad(0.1))])
+                    accepted[0] += 1
+                except RemoteError:
+                    refused[0] += 1
+                time.sleep(0.005)
+
+        t = threading.Thread(target=swap, daemon=True)
+        t.start()
+        done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120, env=_env())
+        stop.set()
+        t.join(10)
+    assert done.returncode == 0, done.stderr[-1500:]
+    (run,) = json.loads((out / "summary.json").read_text())["runs"]
+    assert accepted[0] >= 5, (accepted, refused)          # the second controller's contracts were agreed
+    assert run["violations"] == 0 and run["bench_contract_breaches"] == 0
+    assert run["commands_not_applied"] == 0 and run["contract_monitor"]["breaches"] == 0
+    assert abs(float(np.rad2deg(np.ravel(run["du_max"])[0])) - 0.5) < 1e-9
