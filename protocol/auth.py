@@ -6,8 +6,8 @@ actuator can check that it declared the accepted sets without keeping its replie
 When the actuator accepts a contract for controller ``c`` it draws a fresh 256-bit session key and
 returns it in the :class:`~protocol.messages.ContractAck`. Zenoh routes a query's reply to the
 querier alone, so only that controller (and the actuator) learn the key; it never appears in a
-published message. Every message of the controller's bench loop then carries a tag, HMAC-SHA256
-keyed BLAKE2b with a 128-bit digest (RFC 7693's MAC mode: one C call, about three times faster
+published message. Every message of the controller's bench loop then carries a tag: keyed
+BLAKE2b with a 128-bit digest (RFC 7693's MAC mode: one C call, about three times faster
 than HMAC-SHA256 here, which matters on the loop's path), over an unambiguous encoding of its
 fields:
 
