@@ -54,8 +54,10 @@ from protocol import (
 )
 from protocol.auth import issuer_tag, new_session_key, tag_ok
 from protocol.config import ConfigError
-from protocol.contract_store import ContractMismatch, clean_temp, contract_file, fingerprint, load_contract, save_contract
-from protocol.messages import ContractQuery, Offer
+from protocol.contract_store import (
+    CONTRACT_FILE, ContractMismatch, clean_temp, contract_file, fingerprint, load_contract, save_contract,
+)
+from protocol.messages import DEFAULT_CONTROLLER_ID, ContractQuery, Offer
 from protocol.tap import tap
 
 from .bench import BenchCase
@@ -87,25 +89,6 @@ def _payload(q) -> bytes:
 def _reply(query, data: bytes) -> None:
     tap("actuator", "reply-out", query.key_expr, data)
     query.reply(query.key_expr, data)
-
-
-_last_trim = [0.0]
-
-
-def _trim_heap() -> None:
-    """Give the heap freed after an oversized payload back to the OS (glibc ``malloc_trim``; at
-    most once a second). Zenoh has to receive a payload whole before the size check can refuse
-    it, and glibc would otherwise keep those pages: six 50 MiB pings left the RSS 90 MB higher."""
-    now = time.monotonic()
-    if now - _last_trim[0] < 1.0:
-        return
-    _last_trim[0] = now
-    try:
-        import ctypes
-
-        ctypes.CDLL("libc.so.6").malloc_trim(0)
-    except (OSError, AttributeError):
-        pass   # not glibc: nothing to do
 
 
 def _channel_key(req: ErrorSetRequest) -> bytes:
@@ -201,16 +184,20 @@ class ActuatorService(BenchQueryables):
             log.exception("internal error answering %s", query.key_expr)
             self._reply_err(query, ErrorCode.INTERNAL, f"internal error ({type(exc).__name__})")
 
+    def _too_large(self, query) -> bool:
+        """Refuse a payload over MAX_PAYLOAD_BYTES before it is copied (True if refused; the
+        caller finalises the query). Zenoh itself drops anything over MAX_MESSAGE_BYTES."""
+        size = 0 if query.payload is None else len(query.payload)
+        if size <= MAX_PAYLOAD_BYTES:
+            return False
+        self._reply_err(query, ErrorCode.TOO_LARGE, f"payload is {size} bytes, limit is {MAX_PAYLOAD_BYTES}")
+        return True
+
     def _guard(self, handler):
         def run(query):
             with query:
-                size = 0 if query.payload is None else len(query.payload)
-                if size > MAX_PAYLOAD_BYTES:       # refused before the payload is copied
-                    self._reply_err(query, ErrorCode.TOO_LARGE, f"payload is {size} bytes, limit is {MAX_PAYLOAD_BYTES}")
-                else:
+                if not self._too_large(query):
                     self._answer(query, handler, _payload(query))
-            if size > MAX_PAYLOAD_BYTES:
-                _trim_heap()
 
         return run
 
@@ -244,15 +231,8 @@ class ActuatorService(BenchQueryables):
 
     def _on_ping(self, query) -> None:
         with query:
-            size = 0 if query.payload is None else len(query.payload)
-            if size > MAX_PAYLOAD_BYTES:
-                self._reply_err(query, ErrorCode.TOO_LARGE, f"ping payload is {size} bytes, limit is {MAX_PAYLOAD_BYTES}")
-            else:
+            if not self._too_large(query):
                 _reply(query, _payload(query))
-        if size > MAX_PAYLOAD_BYTES:
-            _trim_heap()
-
-
 
     # contract queryables --------------------------------------------------------------------
     def _on_declaration(self, payload: bytes) -> ActuatorDeclaration:
@@ -269,26 +249,23 @@ class ActuatorService(BenchQueryables):
         """Zenoh's thread: size check and decoding (bounded by the payload limit); a request whose
         answer or refusal is cached is answered here at once (a lookup and a few products); any
         other goes to the worker through the fair queue, or is answered BUSY at once."""
-        size = 0 if query.payload is None else len(query.payload)
-        if size > MAX_PAYLOAD_BYTES:
-            with query:
-                self._reply_err(query, ErrorCode.TOO_LARGE, f"payload is {size} bytes, limit is {MAX_PAYLOAD_BYTES}")
-            _trim_heap()
+        if self._too_large(query):
+            query.drop()
             return
         data = _payload(query)
         try:
             req, key = self._parse(data)
-        except Exception:
-            with query:                     # the typed refusal of a malformed request
-                self._answer(query, self._parse, data)
+        except ProtocolError as exc:        # the typed refusal of a malformed request
+            with query:
+                self.counters["requests"] += 1
+                self._reply_err(query, exc.code, exc.message, exc.request_id)
             return
-        client = client_of(req.request_id)
         g = self._gains.get(key)
         if g is not None:
             with query:
                 self._answer(query, lambda _: self._error_sets(req, key, g), data)
             return
-        if not self._work.offer(client, (query, req, key, client), size + 1024):
+        if not self._work.offer(client_of(req.request_id), (query, req, key), len(data) + 1024):
             with query:
                 self.counters["busy"] += 1
                 self._reply_err(query, ErrorCode.BUSY, "the actuator is busy (too many error-set requests waiting); "
@@ -300,12 +277,13 @@ class ActuatorService(BenchQueryables):
             item = self._work.take(timeout=0.5)
             if item is None:
                 continue
-            query, req, key, client = item
+            query, req, key = item
             with query:
                 self._answer(query, lambda _: self._error_sets(req, key), b"")
 
     def _parse(self, payload: bytes) -> tuple[ErrorSetRequest, bytes]:
-        """Decode and check an error-set request; returns it with its channel's cache key."""
+        """Decode and check an error-set request; returns it with its channel's cache key. Raises
+        only ProtocolError (decode's, or a refusal of the checks here)."""
         req = decode(payload, ErrorSetRequest)   # schema, finiteness, square A_p, B_p rows x len(du_max)
         m = self.model.m
         if req.n_inputs != m:
@@ -367,12 +345,10 @@ class ActuatorService(BenchQueryables):
             # a contract restored from disk (no key yet) may be accepted again by its controller
             restored = (old is not None and old.key is None and old.contract_id == acc.contract_id
                         and old.terms == terms)
-        if not (genuine or restored):
-            raise ProtocolError(ErrorCode.BAD_VALUE, f"unknown contract id {acc.contract_id[:16]}...: accept a reply "
-                                "of this actuator process as it was sent, with its issuer_tag (a reply of an earlier "
-                                "run, or with other sets, is not one: ask for the error sets again)")
-        with self._lock:
-            old = self._sessions.get(owner)
+            if not (genuine or restored):
+                raise ProtocolError(ErrorCode.BAD_VALUE, f"unknown contract id {acc.contract_id[:16]}...: accept a "
+                                    "reply of this actuator process as it was sent, with its issuer_tag (a reply of "
+                                    "an earlier run, or with other sets, is not one: ask for the error sets again)")
             if old is not None and self._running(old.loop):
                 self.counters["conflicts"] += 1
                 raise ProtocolError(ErrorCode.CONFLICT, f"controller {owner!r} has loop {old.loop.loop_id!r} running "
@@ -401,7 +377,7 @@ class ActuatorService(BenchQueryables):
                 del self._sessions[cid]
 
     def _on_contract_current(self, payload: bytes) -> ContractAck:
-        owner = decode(payload, ContractQuery).controller_id if payload else "controller"
+        owner = decode(payload, ContractQuery).controller_id if payload else DEFAULT_CONTROLLER_ID
         with self._lock:
             sess = self._sessions.get(owner)
         if sess is None:
@@ -416,7 +392,7 @@ class ActuatorService(BenchQueryables):
         for p in clean_temp(d):
             log.warning("removed %s (left by an interrupted write)", p)
         for path in sorted(d.glob("contract*.json")) if d.is_dir() else []:
-            owner = "controller" if path.name == "contract.json" else path.stem[len("contract-"):]
+            owner = DEFAULT_CONTROLLER_ID if path.name == CONTRACT_FILE else path.stem[len("contract-"):]
             try:
                 stored = load_contract(d, self.fingerprint, path.name)
             except ContractMismatch as exc:
@@ -436,7 +412,7 @@ class ActuatorService(BenchQueryables):
 
     def close(self) -> None:
         self._stop.set()
-        for q, _, _ in self._work.drain():
+        for q, _, _ in self._work.drain():   # (query, request, channel key)
             try:
                 with q:
                     self._reply_err(q, ErrorCode.BUSY, "the actuator is shutting down")

@@ -27,6 +27,7 @@ import tempfile
 from pathlib import Path
 
 from .config import ConfigError
+from .messages import DEFAULT_CONTROLLER_ID
 
 __all__ = ["save_contract", "load_contract", "clean_temp", "fingerprint", "contract_file", "ContractMismatch",
            "CONTRACT_FILE"]
@@ -52,7 +53,7 @@ def fingerprint(**parts) -> str:
 def contract_file(controller_id: str | None = None) -> str:
     """The file name of the contract held for ``controller_id`` (None or the default id:
     ``contract.json``, the name used before there were several)."""
-    return CONTRACT_FILE if controller_id in (None, "controller") else f"contract-{controller_id}.json"
+    return CONTRACT_FILE if controller_id in (None, DEFAULT_CONTROLLER_ID) else f"contract-{controller_id}.json"
 
 
 def clean_temp(state_dir: str | Path) -> list[Path]:
