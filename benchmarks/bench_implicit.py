@@ -44,6 +44,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))   # the tests' random systems
 
 from actuator_node.error_sets import error_sets  # noqa: E402
 from actuator_node.model import load_actuator  # noqa: E402
@@ -54,6 +55,7 @@ from controller_node.invariance import max_equilibrium as explicit_max_equilibri
 from controller_node.mpc import MPC  # noqa: E402
 from controller_node.plant import Plant, load_case  # noqa: E402
 from controller_node.polytope import PolytopeError  # noqa: E402
+from helpers import random_cs  # noqa: E402  (tests/helpers.py: the same systems as tests/test_implicit.py)
 
 ROOT = Path(__file__).resolve().parent.parent
 log = logging.getLogger("bench_implicit")
@@ -100,30 +102,6 @@ def vehicle_cases():
     cs = build_constraints(model, case.y_max, -case.u_max, case.u_max, du)
     out.append((f"vehicle nominal {np.rad2deg(du[0]):.1f} deg", cs, case.Q, case.R, e))
     return out
-
-
-def _random_stable(rng, n, slowest, fastest):
-    Qm, _ = np.linalg.qr(rng.normal(size=(n, n)))
-    T = np.triu(rng.normal(size=(n, n)) * 0.5, 1)
-    np.fill_diagonal(T, -rng.uniform(slowest, fastest, size=n))
-    return Qm @ T @ Qm.T
-
-
-def random_cs(seed: int, n_p: int, m: int, unstable: bool, ts: float = 0.2, w_frac: float = 0.05,
-              du: float = 0.3):
-    """As tests/test_implicit.py: C_p = I, |y| <= 1, |u| <= 1, |Delta u| <= du, W_x = w_frac of one
-    step's effect; ``unstable`` moves the slowest mode into the right half plane."""
-    rng = np.random.default_rng(seed)
-    A = _random_stable(rng, n_p, 0.3, 4.0)
-    if unstable:
-        A = A + np.eye(n_p) * (rng.uniform(0.3, 1.0) - float(np.max(np.linalg.eigvals(A).real)))
-    B = rng.normal(size=(n_p, m))
-    mdl = Plant.from_matrices(A, B, np.eye(n_p), np.zeros((n_p, m))).sampled(ts).incremental()
-    lim = Limits.from_bounds(n_p, n_p, m, y_min=-np.ones(n_p), y_max=np.ones(n_p),
-                             u_min=-np.ones(m), u_max=np.ones(m))
-    wx = w_frac * np.abs(mdl.sampled.B_m).sum(axis=1) * du
-    cs = constraint_set(mdl, lim, np.full(m, du), wx, np.zeros(m))
-    return cs, np.ones(n_p + m), np.ones(m), mdl.equilibrium(0, 1.0)
 
 
 # --- measurements ---------------------------------------------------------------------------------

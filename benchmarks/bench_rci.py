@@ -38,17 +38,18 @@ from threadpoolctl import threadpool_limits
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
+sys.path.insert(0, str(ROOT / "tests"))   # the tests' random systems
 
 from actuator_node.error_sets import error_sets  # noqa: E402
 from actuator_node.model import load_actuator  # noqa: E402
 from baseline import certify_rci_old, maximal_rci_lp, maximal_rci_old  # noqa: E402
 from timing import median_time  # noqa: E402
-from controller_node.constraints import Limits, constraint_set  # noqa: E402
 from controller_node.invariance import (  # noqa: E402
     RCIBudget, RCIError, build_constraints, certify_rci, max_equilibrium, maximal_rci,
 )
-from controller_node.plant import Plant, load_case  # noqa: E402
+from controller_node.plant import load_case  # noqa: E402
 from controller_node.polytope import Polytope  # noqa: E402
+from helpers import random_cascade  # noqa: E402  (tests/helpers.py: the systems of tests/test_invariance.py)
 
 #: random systems (n, m, unstable, seed); n = n_p + m
 SYSTEMS = [(3, 1, False, 0), (3, 1, True, 0), (3, 2, True, 3), (4, 1, False, 2), (4, 1, True, 1),
@@ -114,24 +115,6 @@ def bench_vehicle(repeat: int) -> list:
 
 
 # --- the certificate ----------------------------------------------------------------------------
-
-def random_cascade(seed: int, n_p: int, m: int, unstable: bool, ts: float = 0.2, wx: float = 0.005):
-    """As tests/test_invariance.py: n_p random outputs |y| <= 1, |u| <= 1, |Delta u| <= 0.2,
-    |w_x| <= wx; ``unstable`` moves the slowest eigenvalue to +0.1 .. +0.3."""
-    rng = np.random.default_rng(seed)
-    Qm, _ = np.linalg.qr(rng.normal(size=(n_p, n_p)))
-    T = np.triu(rng.normal(size=(n_p, n_p)) * 0.5, 1)
-    np.fill_diagonal(T, -rng.uniform(0.3, 3.0, size=n_p))
-    A = Qm @ T @ Qm.T
-    if unstable:
-        A = A + (rng.uniform(0.1, 0.3) - np.max(np.linalg.eigvals(A).real)) * np.eye(n_p)
-    B = rng.normal(size=(n_p, m))
-    Cp = rng.normal(size=(n_p, n_p))
-    mdl = Plant.from_matrices(A, B, Cp, np.zeros((n_p, m))).sampled(ts).incremental()
-    lim = Limits.from_bounds(n_p, n_p, m, y_min=-np.ones(n_p), y_max=np.ones(n_p), u_min=-np.ones(m),
-                             u_max=np.ones(m))
-    return constraint_set(mdl, lim, np.full(m, 0.2), W_x=np.full(n_p, wx))
-
 
 def old_certificate_bytes(cs, C: Polytope) -> float:
     """Size of the old certificate's (vertices, positive rows, negative rows) float64 array."""

@@ -42,6 +42,44 @@ def random_plant(rng: np.random.Generator, n_p: int, m: int) -> tuple[np.ndarray
     return A_p, B_p
 
 
+def random_cs(seed: int, n_p: int, m: int, unstable: bool, ts: float = 0.2, w_frac: float = 0.05,
+              du: float = 0.3):
+    """Random plant with C_p = I, |y| <= 1, |u| <= 1, |Delta u| <= du; W_x a fraction of one
+    step's effect. ``unstable`` moves the slowest mode into the right half plane. Returns the
+    constraint set, Q, R and the equilibrium direction of output 0 (tests/test_implicit.py and
+    benchmarks/bench_implicit.py use the same systems)."""
+    from controller_node.constraints import Limits, constraint_set
+    from controller_node.plant import Plant
+
+    rng = np.random.default_rng(seed)
+    A = random_stable(rng, n_p, 0.3, 4.0)
+    if unstable:
+        A = A + np.eye(n_p) * (rng.uniform(0.3, 1.0) - float(np.max(np.linalg.eigvals(A).real)))
+    B = rng.normal(size=(n_p, m))
+    mdl = Plant.from_matrices(A, B, np.eye(n_p), np.zeros((n_p, m))).sampled(ts).incremental()
+    lim = Limits.from_bounds(n_p, n_p, m, y_min=-np.ones(n_p), y_max=np.ones(n_p),
+                             u_min=-np.ones(m), u_max=np.ones(m))
+    wx = w_frac * np.abs(mdl.sampled.B_m).sum(axis=1) * du
+    cs = constraint_set(mdl, lim, np.full(m, du), wx, np.zeros(m))
+    return cs, np.ones(n_p + m), np.ones(m), mdl.equilibrium(0, 1.0)
+
+def random_cascade(seed: int, n_p: int, m: int, unstable: bool, ts: float = 0.2, wx: float = 0.005):
+    """A random plant (1) with n_p outputs |y| <= 1 (so C_0 is bounded), |u| <= 1, |Delta u| <= 0.2
+    and W_x = {|w| <= wx}; ``unstable`` shifts the slowest eigenvalue to +0.1 .. +0.3."""
+    from controller_node.constraints import Limits, constraint_set
+    from controller_node.plant import Plant
+
+    rng = np.random.default_rng(seed)
+    A = random_stable(rng, n_p, 0.3, 3.0)
+    if unstable:
+        A = A + (rng.uniform(0.1, 0.3) - np.max(np.linalg.eigvals(A).real)) * np.eye(n_p)
+    B = rng.normal(size=(n_p, m))
+    Cp = rng.normal(size=(n_p, n_p))
+    mdl = Plant.from_matrices(A, B, Cp, np.zeros((n_p, m))).sampled(ts).incremental()
+    lim = Limits.from_bounds(n_p, n_p, m, y_min=-np.ones(n_p), y_max=np.ones(n_p), u_min=-np.ones(m),
+                             u_max=np.ones(m))
+    return constraint_set(mdl, lim, np.full(m, 0.2), W_x=np.full(n_p, wx))
+
 # --- real processes and sessions on loopback --------------------------------------------------
 
 def zenoh_session(connect_port: int):

@@ -13,7 +13,6 @@ from scipy.optimize import linprog
 
 from actuator_node.error_sets import error_sets
 from actuator_node.model import load_actuator
-from controller_node.constraints import Limits, constraint_set
 from controller_node.implicit import (
     LiftedSet, TubeMPC, as_lifted, certify_implicit, implicit_rci, max_equilibrium,
 )
@@ -25,7 +24,7 @@ from controller_node.invariance import max_equilibrium as explicit_max_equilibri
 from controller_node.plant import Plant, load_case
 from controller_node.polytope import Polytope
 
-from helpers import ACTUATOR, CASE, random_stable
+from helpers import ACTUATOR, CASE, random_cs
 
 case = load_case(CASE)
 act = load_actuator(ACTUATOR)
@@ -46,23 +45,6 @@ def vehicle_exact(du_deg: float):
     return maximal_rci(vehicle(du_deg)[0], progress=False).C
 
 
-def random_cs(seed: int, n_p: int, m: int, unstable: bool, ts: float = 0.2, w_frac: float = 0.05,
-              du: float = 0.3):
-    """Random plant with C_p = I, |y| <= 1, |u| <= 1, |Delta u| <= du; W_x a fraction of one
-    step's effect. ``unstable`` moves the slowest mode into the right half plane."""
-    rng = np.random.default_rng(seed)
-    A = random_stable(rng, n_p, 0.3, 4.0)
-    if unstable:
-        A = A + np.eye(n_p) * (rng.uniform(0.3, 1.0) - float(np.max(np.linalg.eigvals(A).real)))
-    B = rng.normal(size=(n_p, m))
-    mdl = Plant.from_matrices(A, B, np.eye(n_p), np.zeros((n_p, m))).sampled(ts).incremental()
-    lim = Limits.from_bounds(n_p, n_p, m, y_min=-np.ones(n_p), y_max=np.ones(n_p),
-                             u_min=-np.ones(m), u_max=np.ones(m))
-    wx = w_frac * np.abs(mdl.sampled.B_m).sum(axis=1) * du
-    cs = constraint_set(mdl, lim, np.full(m, du), wx, np.zeros(m))
-    return cs, np.ones(n_p + m), np.ones(m)
-
-
 # (seed, n_p, m, unstable): the exact C is computable for these in well under a second
 EXACT_CASES = [(0, 2, 1, False), (0, 2, 1, True), (1, 3, 1, False), (0, 2, 2, False),
                (2, 2, 1, True), (0, 4, 1, False), (2, 1, 2, True), (1, 2, 3, False)]
@@ -72,7 +54,7 @@ IMPLICIT_CASES = [(0, 5, 1, True), (0, 4, 3, True), (0, 5, 2, False)]
 
 @functools.lru_cache(maxsize=None)
 def rand(seed, n_p, m, unstable):
-    cs, Q, R = random_cs(seed, n_p, m, unstable)
+    cs, Q, R, _ = random_cs(seed, n_p, m, unstable)
     return cs, Q, R, implicit_rci(cs, Q, R, progress=False)
 
 
@@ -161,7 +143,7 @@ def test_robust_step_exists_at_sampled_points(which):
         cs, res = vehicle(0.3)
     else:
         if which == (0, 3, 1, False):
-            cs, Q, R = random_cs(0, 3, 1, False)
+            cs, Q, R, _ = random_cs(0, 3, 1, False)
             res = implicit_rci(cs, Q, R, progress=False)
         else:
             cs, _, _, res = rand(*which)
@@ -437,7 +419,7 @@ def test_pruning_keeps_the_set(which):
         cs, _ = vehicle(0.3)
         Q, R = case.Q, case.R
     else:
-        cs, Q, R = random_cs(*which)
+        cs, Q, R, _ = random_cs(*which)
     full = implicit_rci(cs, Q, R, progress=False, prune_seconds=0.0)
     assert full.C.n_rows == full.C.policy.rows_unpruned and full.certified
     N = full.iterations

@@ -25,7 +25,7 @@ from controller_node.invariance import (
 from controller_node.plant import Plant, load_case
 from controller_node.polytope import Box, Polytope, PolytopeError, eliminate
 
-from helpers import ACTUATOR, CASE, random_stable
+from helpers import ACTUATOR, CASE, random_cascade
 
 case = load_case(CASE)
 act = load_actuator(ACTUATOR)
@@ -206,21 +206,6 @@ def test_terminal_ingredients_remark1():
 
 
 # --- random cascades, checked by the test's own LPs ---------------------------------------------
-
-def random_cascade(seed: int, n_p: int, m: int, unstable: bool, ts: float = 0.2, wx: float = 0.005):
-    """A random plant (1) with n_p outputs |y| <= 1 (so C_0 is bounded), |u| <= 1, |Delta u| <= 0.2
-    and W_x = {|w| <= wx}; ``unstable`` shifts the slowest eigenvalue to +0.1 .. +0.3."""
-    rng = np.random.default_rng(seed)
-    A = random_stable(rng, n_p, 0.3, 3.0)
-    if unstable:
-        A = A + (rng.uniform(0.1, 0.3) - np.max(np.linalg.eigvals(A).real)) * np.eye(n_p)
-    B = rng.normal(size=(n_p, m))
-    Cp = rng.normal(size=(n_p, n_p))
-    mdl = Plant.from_matrices(A, B, Cp, np.zeros((n_p, m))).sampled(ts).incremental()
-    lim = Limits.from_bounds(n_p, n_p, m, y_min=-np.ones(n_p), y_max=np.ones(n_p), u_min=-np.ones(m),
-                             u_max=np.ones(m))
-    return constraint_set(mdl, lim, np.full(m, 0.2), W_x=np.full(n_p, wx))
-
 
 def lp_margin(cs, C, x) -> float:
     """max over Delta u of the smallest slack of (x, Delta u) in K and A x + B Delta u + B_w w in C
