@@ -29,18 +29,13 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from casestudy.attack import KINDS, measure  # noqa: E402
+from casestudy.attack import KINDS, measure, rss_mb  # noqa: E402
 from casestudy.demo import _env, free_port, start_actuator, stop  # noqa: E402
 from protocol import Keys  # noqa: E402
 from protocol.session import make_config, open_session, wait_for_liveliness  # noqa: E402
 
 CASE = ROOT / "cases" / "vehicle_steering.toml"
 ACTUATOR = ROOT / "cases" / "steering_actuator.toml"
-
-
-def _rss_mb(pid: int) -> float:
-    with open(f"/proc/{pid}/status") as fh:
-        return int(fh.read().split("VmRSS:")[1].split()[0]) / 1024
 
 
 def main(argv=None) -> int:
@@ -60,7 +55,7 @@ def main(argv=None) -> int:
         measure(s, keys, 1.0)
         base = measure(s, keys, min(seconds, 10.0))
         for kind in KINDS:
-            rss0 = _rss_mb(act.pid)
+            rss0 = rss_mb(act.pid)
             fl = subprocess.Popen([sys.executable, "-m", "casestudy.attack", "flood", "--connect",
                                    f"tcp/127.0.0.1:{port}", "--kind", kind, "--threads", str(args.threads),
                                    "--seconds", str(seconds)], stdout=subprocess.PIPE, text=True, env=_env(),
@@ -69,7 +64,7 @@ def main(argv=None) -> int:
             time.sleep(0.5)
             lat = measure(s, keys, seconds - 1.5)
             out = fl.communicate(timeout=seconds + 60)[0].strip()
-            rows.append((kind, lat, out, _rss_mb(act.pid) - rss0))
+            rows.append((kind, lat, out, rss_mb(act.pid) - rss0))
     finally:
         s.close()
         stop(act)

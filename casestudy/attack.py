@@ -27,7 +27,7 @@ import numpy as np
 
 from protocol import ErrorSetRequest, Keys, decode, encode
 
-__all__ = ["measure", "flood"]
+__all__ = ["measure", "flood", "rss_mb"]
 
 KINDS = ("refusals", "distinct", "same", "ping")
 
@@ -105,6 +105,12 @@ def measure(session, keys: Keys, seconds: float, period: float = 0.02) -> np.nda
         out.append(time.perf_counter() - t0 if ok else float("inf"))
         time.sleep(period)
     return np.array(out)
+
+
+def rss_mb(pid: int) -> float:
+    """Resident memory of process ``pid`` in MB (Linux: VmRSS of /proc/PID/status)."""
+    with open(f"/proc/{pid}/status") as fh:
+        return int(fh.read().split("VmRSS:")[1].split()[0]) / 1024
 
 
 def main(argv=None) -> int:

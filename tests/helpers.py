@@ -103,6 +103,20 @@ def ask(session, key, payload: bytes, timeout=5.0):
     return "err", decode(r.err.payload.to_bytes(), ErrorReply)
 
 
+def controller(port: int, out, *extra, env=None, **kw):
+    """``controller-node run`` for the vehicle case against the actuator on 127.0.0.1:port, as a
+    process with pipes (``env`` adds variables; ``extra`` are more flags)."""
+    import subprocess
+    import sys
+
+    from casestudy.demo import _env
+
+    cmd = [sys.executable, "-m", "controller_node", "run", "--plant", str(CASE), "--connect", f"tcp/127.0.0.1:{port}",
+           "--listen", "tcp/127.0.0.1:0", "--out", str(out), *extra]
+    return subprocess.Popen(cmd, env={**_env(), **(env or {})}, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, **kw)
+
+
 def _actuator_factory():
     import pytest
 

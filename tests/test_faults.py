@@ -10,15 +10,13 @@ from __future__ import annotations
 import json
 import os
 import signal
-import subprocess
-import sys
 import threading
 import time
 
 import numpy as np
 import pytest
 
-from casestudy.demo import _env, free_port, start_actuator, stop
+from casestudy.demo import free_port, start_actuator, stop
 from controller_node.monitor import ContractMonitor
 from controller_node.negotiation import negotiate
 from controller_node.plant import load_case
@@ -26,20 +24,13 @@ from controller_node.remote import ActuatorUnavailable, BenchProtocolError, Remo
 from protocol import Command, ContractAck, ErrorReply, Keys, LoopStart, PlantState, decode, encode
 from protocol.auth import command_tag, new_session_key, request_tag, state_tag, tag_ok
 
-from helpers import ACTUATOR, CASE, ROOT, ControllerSession, actuator, wait_alive, zenoh_session  # noqa: F401 (fixture)
+from helpers import ACTUATOR, CASE, ROOT, ControllerSession, actuator, controller, wait_alive, zenoh_session  # noqa: F401
 
 KEYS = Keys()
 SLOW = ROOT / "tests" / "data" / "slow_actuator.toml"
 case = load_case(CASE)
 model = case.plant.sampled(case.ts).incremental()
 DU = np.array([np.deg2rad(0.3)])
-
-
-def controller(port: int, out, *extra, env=None, **kw) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "controller_node", "run", "--plant", str(CASE), "--connect", f"tcp/127.0.0.1:{port}",
-           "--listen", "tcp/127.0.0.1:0", "--out", str(out), *extra]
-    return subprocess.Popen(cmd, env={**_env(), **(env or {})}, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, **kw)
 
 
 def ask(session, key, msg, timeout=5.0):

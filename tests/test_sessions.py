@@ -27,25 +27,15 @@ import time
 import numpy as np
 import pytest
 
+from casestudy.attack import rss_mb
 from casestudy.demo import _env, start_actuator, stop
 from protocol import ContractAcceptance, Keys, LoopStart, PlantState, content_hash, decode, encode
 from protocol.auth import new_session_key, state_tag
 
-from helpers import CASE, ROOT, ControllerSession, actuator, ask, wait_alive, zenoh_session  # noqa: F401
+from helpers import CASE, ROOT, ControllerSession, actuator, ask, controller, wait_alive, zenoh_session  # noqa: F401
 
 KEYS = Keys()
 SLOW = ROOT / "tests" / "data" / "slow_actuator.toml"
-
-
-def controller(port: int, out, *extra) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "controller_node", "run", "--plant", str(CASE), "--connect", f"tcp/127.0.0.1:{port}",
-           "--listen", "tcp/127.0.0.1:0", "--out", str(out), *extra]
-    return subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-
-
-def _rss_mb(pid: int) -> float:
-    with open(f"/proc/{pid}/status") as fh:
-        return int(fh.read().split("VmRSS:")[1].split()[0]) / 1024
 
 
 # --- a third peer during a real loop ------------------------------------------------------------
@@ -210,7 +200,7 @@ def test_flood_of_refusals_leaves_another_client_fast_and_memory_flat(actuator):
     s = zenoh_session(port)
     wait_alive(s, KEYS.liveliness)
     measure(s, KEYS, 1.0)                       # warm: the honest request's gains are cached
-    rss0 = _rss_mb(proc.pid)
+    rss0 = rss_mb(proc.pid)
     flood = subprocess.Popen([sys.executable, "-m", "casestudy.attack", "flood", "--connect", f"tcp/127.0.0.1:{port}",
                               "--kind", "refusals", "--threads", "12", "--seconds", "20"],
                              stdout=subprocess.PIPE, text=True, env=_env(), cwd=str(ROOT))
@@ -218,9 +208,9 @@ def test_flood_of_refusals_leaves_another_client_fast_and_memory_flat(actuator):
         assert flood.stdout.readline().strip() == "flooding"
         time.sleep(1.0)
         lat = measure(s, KEYS, 17.0)
-        rss = [_rss_mb(proc.pid)]
+        rss = [rss_mb(proc.pid)]
         out = flood.communicate(timeout=60)[0]
-        rss.append(_rss_mb(proc.pid))
+        rss.append(rss_mb(proc.pid))
     finally:
         if flood.poll() is None:
             flood.kill()
@@ -242,14 +232,14 @@ def test_busy_and_size_limits(actuator):
     wait_alive(s, KEYS.liveliness)
     # above 64 KiB: refused by the node before it is copied; above 256 KiB: Zenoh never
     # reassembles it (protocol.session.bound_messages), so nothing of it is allocated whole
-    rss0 = _rss_mb(proc.pid)
+    rss0 = rss_mb(proc.pid)
     for key in (KEYS.ping, KEYS.error_sets):
         kind, err = ask(s, key, b"\x00" * (100 << 10))
         assert kind == "err" and err.code == "TOO_LARGE"
     for _ in range(3):   # no answer from the node: only Zenoh's own "Timeout" error
         replies = list(s.get(KEYS.ping, payload=b"\x00" * (50 << 20), timeout=1.0))
         assert all(r.ok is None and r.err.payload.to_bytes() == b"Timeout" for r in replies), replies
-    assert _rss_mb(proc.pid) - rss0 < 5
+    assert rss_mb(proc.pid) - rss0 < 5
     kind, data = ask(s, KEYS.ping, b"\x01" * 1000)
     assert kind == "ok" and data == b"\x01" * 1000
     # 64 concurrent distinct requests of one requester: at most 4 wait, the rest are BUSY at once
