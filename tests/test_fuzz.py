@@ -1363,40 +1363,61 @@ def test_fuzz_controller_subscribers(node, tmp_path):
 
     watch = s.declare_subscriber(KEYS.command, on_command)
     spy = s.declare_subscriber(KEYS.plant_state, on_state)
-    pubs = {key: s.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+    # DROP, not BLOCK: a BLOCK publisher stalls while a receiver's queue is full, and once (in CI, on a
+    # loaded machine) it stalled for the whole closed loop, so no fuzz payload arrived while the loop
+    # ran. The flood must keep going; a payload Zenoh drops is simply one fewer.
+    pubs = {key: s.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP)
             for key in {k for k, _ in pool} | {KEYS.plant_state}}
-    done = threading.Event()
     puts: list[float] = []
     forged: list[float] = []
 
-    def flood():
-        i = 0
-        while not done.is_set():
-            key, payload = pool[i % len(pool)]
-            pubs[key].put(payload)
-            puts.append(time.monotonic())
-            i += 1
-            if i % 10 == 0:
-                for data in forge():
-                    pubs[KEYS.plant_state].put(data)
-                    forged.append(time.monotonic())
-                time.sleep(0.0005)
+    def attempt(out) -> tuple[dict, int, int]:
+        """One controller run under the flood: its record, and how many fuzz payloads and forged
+        states of its loop were sent while its closed loop ran."""
+        commands.clear()
+        loop_ids.clear()
+        latest.clear()
+        puts.clear()
+        forged.clear()
+        done = threading.Event()
 
-    out = tmp_path / "fuzzed"
-    ctl = _controller(port, out)
-    flooder = threading.Thread(target=flood, daemon=True)
-    flooder.start()
+        def flood():
+            i = 0
+            while not done.is_set():
+                key, payload = pool[i % len(pool)]
+                pubs[key].put(payload)
+                puts.append(time.monotonic())
+                i += 1
+                if i % 10 == 0:
+                    for data in forge():
+                        pubs[KEYS.plant_state].put(data)
+                        forged.append(time.monotonic())
+                    time.sleep(0.0005)
+
+        ctl = _controller(port, out)
+        flooder = threading.Thread(target=flood, daemon=True)
+        flooder.start()
+        try:
+            run = _nominal_run(ctl, out)
+        finally:
+            done.set()
+            flooder.join(10)
+        in_loop = sum(commands[0] <= t <= commands[-1] for t in puts) if commands else 0
+        forged_in = sum(commands[0] <= t <= commands[-1] for t in forged) if commands else 0
+        return run, in_loop, forged_in
+
     try:
-        fuzzed = _nominal_run(ctl, out)
+        # The closed loop lasts some 50 ms in lockstep; if the scheduler kept the flood thread off
+        # the CPU for all of it, nothing was tested, so run again (at most 3 times), never pass.
+        for n in range(3):
+            fuzzed, during_loop, forged_in_loop = attempt(tmp_path / f"fuzzed{n}")
+            if during_loop and forged_in_loop:
+                break
     finally:
-        done.set()
-        flooder.join(10)
         watch.undeclare()
         spy.undeclare()
         for p in pubs.values():
             p.undeclare()
-    during_loop = sum(commands[0] <= t <= commands[-1] for t in puts) if commands else 0
-    forged_in_loop = sum(commands[0] <= t <= commands[-1] for t in forged) if commands else 0
     COUNTS["controller"] = distinct
     print(f"\ncontroller: {distinct} distinct fuzz payloads, {len(puts)} puts during the run "
           f"({during_loop} while its closed loop ran), it dropped {fuzzed['stale_states_dropped']} states (undecodable, other loops', "
