@@ -7,7 +7,7 @@ CASE   ?=
 CASE_ARG := $(if $(CASE),--case $(CASE),)
 STAMP  := $(VENV)/.installed
 
-.PHONY: all demo test reproduce bench clean
+.PHONY: all demo demo-select test reproduce bench clean
 
 all: test
 
@@ -25,6 +25,10 @@ reproduce: $(STAMP)
 
 demo: $(STAMP)
 	$(PY) -m casestudy.demo --out $(OUT) $(CASE_ARG)
+
+# three steering suppliers of different quality; controller-node select ranks them (docs/selection.md)
+demo-select: $(STAMP)
+	$(PY) -m casestudy.demo_select --out $(OUT)
 
 bench: $(STAMP)
 	$(PY) benchmarks/run.py

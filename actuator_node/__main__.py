@@ -66,6 +66,23 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--bench-actuator", metavar="ACT.toml",
                    help="simulate this actuator on the bench instead of the declared one (fault tests: a "
                         "slower actuator than declared breaches the contract)")
+    b = sub.add_parser("bench", help="run the bench of a composite plant (true plant and every supplier's actuator)",
+                       description="The physical world of a plant whose inputs are driven by several suppliers' "
+                       "actuators ([composition] of the case file): the true plant and every true actuator, over "
+                       "Zenoh under its own id. Each supplier runs 'actuator-node serve' without --bench-case. A "
+                       "controller's session is opened by a composite acceptance that every supplier confirms. "
+                       "Stops cleanly on SIGINT or SIGTERM.")
+    b.add_argument("--bench-case", required=True, metavar="CASE.toml",
+                   help="the composite case: [plant], [constraints], [controller].ts and [composition]")
+    b.add_argument("--bench-actuator", action="append", required=True, metavar="ID=ACT.toml",
+                   help="the true actuator of supplier ID (repeatable: one per supplier of [composition])")
+    add_zenoh_args(b)
+    b.set_defaults(id=None)   # the bench's id: --id, else composition.bench of the case
+    b.add_argument("--realtime", action="store_true", help="bench advances on the wall clock every T_s")
+    b.add_argument("--substeps", type=int, default=30, help="bench fine-grid points per period (default 30)")
+    b.add_argument("--on-breach", choices=["reject", "clamp"], default="reject",
+                   help="a command outside U_a or stepping beyond the agreed Delta U of its channel is rejected "
+                        "(the last command is held) or clamped (default: reject)")
     return ap
 
 
@@ -121,6 +138,9 @@ def main(argv=None) -> int:
             raise ConfigError(f"--substeps: must be >= 1, got {args.substeps}")
         if args.command == "error-sets":
             return cmd_error_sets(args)
+        if args.command == "bench":
+            from .composite import bench_main
+            return bench_main(args)
         from .service import serve_main
         return serve_main(args)
 

@@ -18,8 +18,9 @@ from protocol.config import ConfigError
 from .disclosure import Disclosure
 from .error_sets import ErrorSets, error_sets
 from .model import ActuatorModel
+from .switching import SwitchBounds, switch_bounds
 
-__all__ = ["LocalActuatorPort", "DeclaredRange"]
+__all__ = ["LocalActuatorPort", "DeclaredRange", "IntersampleErrorSets"]
 
 
 @dataclass(frozen=True)
@@ -39,6 +40,18 @@ class DeclaredErrorSets:
     W_x: np.ndarray
     W_u: np.ndarray
     W_x_paper: None = None
+
+
+@dataclass(frozen=True)
+class IntersampleErrorSets:
+    """W_x, W_u at the sampling instants and W_x^inter, W_u^inter for every t between them
+    (:mod:`actuator_node.intersample`); rounded up under disclosure control."""
+
+    W_x: np.ndarray
+    W_u: np.ndarray
+    W_x_inter: np.ndarray
+    W_u_inter: np.ndarray
+    W_x_paper: np.ndarray | None = None
 
 
 class LocalActuatorPort:
@@ -61,14 +74,43 @@ class LocalActuatorPort:
         return DeclaredRange(np.array(self._range[0]), np.array(self._range[1]),
                              None if m.dc_gain is None else m.dc_gain.copy(), menu)
 
-    def error_sets(self, du_max, ts, A_p, B_p) -> ErrorSets | DeclaredErrorSets:
-        """(16a)-(16b) for Delta U = {|du| <= du_max}, T_s and the plant's input channel (A_p, B_p)."""
+    def error_sets(self, du_max, ts, A_p, B_p, intersample: int | None = None):
+        """(16a)-(16b) for Delta U = {|du| <= du_max}, T_s and the plant's input channel (A_p, B_p);
+        with ``intersample = N`` also the bounds for every t between sampling instants, one row per
+        cell of N equal cells of [0, T_s] (:class:`IntersampleErrorSets`)."""
         self.requests += 1
         d = self._disclosure
         if not d.match(float(ts), [float(v) for v in np.ravel(du_max)]):
             raise ConfigError(f"(ts, du_max) = ({float(ts):g}, {np.ravel(du_max).tolist()}) is not on this "
                               "actuator's menu")
         e = error_sets(self._model, A_p, B_p, ts, du_max)
+        if intersample:
+            from .intersample import intersample_bounds, intersample_gains
+
+            wx, wu = intersample_bounds(intersample_gains(self._model, A_p, B_p, ts, intersample), e.du_max)
+            if d.round_digits is None:
+                return IntersampleErrorSets(e.W_x, e.W_u, wx, wu, e.W_x_paper)
+            up = lambda M: np.array([d.bounds(row) for row in M.tolist()])   # noqa: E731
+            return IntersampleErrorSets(np.array(d.bounds(e.W_x.tolist())), np.array(d.bounds(e.W_u.tolist())),
+                                        up(wx), up(wu))
         if d.round_digits is None:
             return e
         return DeclaredErrorSets(np.array(d.bounds(e.W_x.tolist())), np.array(d.bounds(e.W_u.tolist())))
+
+    def switch_bounds(self, du_from, du_to, ts, A_p, B_p, steps: int):
+        """Transition bounds W_x^(s), W_u^(s), s = 0 .. steps, after a switch from Delta U = du_from
+        to du_to (:func:`actuator_node.switching.switch_bounds`), rounded up under disclosure
+        control like the error sets; the record has ``W_x``, ``W_u`` (one row per s), ``W_x_to``,
+        ``W_u_to``."""
+        self.requests += 1
+        d = self._disclosure
+        for name, du in (("du_from", du_from), ("du_to", du_to)):
+            if not d.match(float(ts), [float(v) for v in np.ravel(du)]):
+                raise ConfigError(f"{name}: (ts, du) = ({float(ts):g}, {np.ravel(du).tolist()}) is not on this "
+                                  "actuator's menu")
+        sb = switch_bounds(self._model, A_p, B_p, ts, du_from, du_to, steps)
+        if d.round_digits is None:
+            return sb
+        up = lambda M: np.array([d.bounds(row) for row in np.atleast_2d(M).tolist()])   # noqa: E731
+        return SwitchBounds(sb.du_from, sb.du_to, up(sb.W_x), up(sb.W_u), up(sb.W_x_to)[0], up(sb.W_u_to)[0])
+

@@ -4,6 +4,8 @@ Queryables (keys from :mod:`protocol.keys`):
 
 * ``declaration``: replies :class:`ActuatorDeclaration` (U_a, the dc gain if not unit, the menu);
 * ``error_sets``: :class:`ErrorSetRequest` in, :class:`ErrorSetReply` out (Section III-A);
+* ``switch_bounds``: :class:`SwitchBoundsRequest` in, :class:`SwitchBoundsReply` out: the error
+  bounds for the samples right after a switch between two contracts (docs/math.md);
 * ``contract``: :class:`ContractAcceptance` in, :class:`ContractAck` out (opens a session);
 * ``contract/current``: :class:`ContractQuery` (or nothing) in, the contract held for that controller;
 * ``bench/reset`` and ``bench/report``: start a closed loop on the bench, get its verdict;
@@ -57,7 +59,7 @@ from protocol.config import ConfigError
 from protocol.contract_store import (
     CONTRACT_FILE, ContractMismatch, clean_temp, contract_file, fingerprint, load_contract, save_contract,
 )
-from protocol.messages import DEFAULT_CONTROLLER_ID, ContractQuery, Offer
+from protocol.messages import DEFAULT_CONTROLLER_ID, ContractQuery, Offer, SwitchBoundsReply, SwitchBoundsRequest
 from protocol.tap import tap
 
 from .bench import BenchCase
@@ -65,8 +67,10 @@ from .bench_loop import BenchLoop, Session
 from .bench_service import LOOP_IDLE_SECONDS, LOOPS_KEPT, BenchQueryables  # noqa: F401 (re-exported)
 from .disclosure import Disclosure
 from .error_sets import MAX_HORIZON, ROUNDOFF_INFLATION, TAIL_ABS_TOL, TAIL_REL_TOL, check_request, error_gains
+from .intersample import intersample_bounds, intersample_gains
 from .model import ActuatorModel
 from .stores import ByteLRU, FairQueue, client_of, list_bytes
+from .switching import switch_bounds
 
 __all__ = ["ActuatorService"]
 
@@ -150,6 +154,7 @@ class ActuatorService(BenchQueryables):
         self._entities += [
             s.declare_queryable(k.declaration, self._guard(self._on_declaration)),
             s.declare_queryable(k.error_sets, self._on_error_sets_query),
+            s.declare_queryable(k.switch_bounds, self._on_switch_bounds_query),
             s.declare_queryable(k.contract, self._guard(self._on_contract)),
             s.declare_queryable(k.contract_current, self._guard(self._on_contract_current)),
             s.declare_queryable(k.ping, self._on_ping),
@@ -279,7 +284,65 @@ class ActuatorService(BenchQueryables):
                 continue
             query, req, key = item
             with query:
-                self._answer(query, lambda _: self._error_sets(req, key), b"")
+                if isinstance(req, SwitchBoundsRequest):
+                    self._answer(query, lambda _: self._switch_bounds(req), b"")
+                else:
+                    self._answer(query, lambda _: self._error_sets(req, key), b"")
+
+    def _on_switch_bounds_query(self, query) -> None:
+        """Transition bounds after a switch between two contracts (issue 9): decoded and checked on
+        Zenoh's thread, computed by the worker through the same fair queue as the error sets (the
+        cost grows with the steps asked for, so it never runs on Zenoh's thread)."""
+        if self._too_large(query):
+            query.drop()
+            return
+        data = _payload(query)
+        try:
+            req = decode(data, SwitchBoundsRequest)
+            m = self.model.m
+            if len(req.du_to) != m:
+                raise ProtocolError(ErrorCode.BAD_DIMENSIONS, f"du_to has {len(req.du_to)} entries; this actuator "
+                                    f"has {m} input(s)", req.request_id)
+            if min(req.du_from + req.du_to) <= 0:
+                raise ProtocolError(ErrorCode.BAD_VALUE, "du_from, du_to: every entry must be > 0", req.request_id)
+            for name, du in (("du_from", req.du_from), ("du_to", req.du_to)):
+                if not self.disclosure.match(req.ts, du):
+                    raise ProtocolError(ErrorCode.BAD_VALUE, f"{name}: (ts, du) = ({req.ts:g}, {du}) is not on this "
+                                        "actuator's menu; its declaration lists the (ts, du_max) pairs it answers",
+                                        req.request_id)
+        except ProtocolError as exc:
+            with query:
+                self.counters["requests"] += 1
+                self._reply_err(query, exc.code, exc.message, exc.request_id)
+            return
+        if not self._work.offer(client_of(req.request_id), (query, req, None), len(data) + 1024):
+            with query:
+                self.counters["busy"] += 1
+                self._reply_err(query, ErrorCode.BUSY, "the actuator is busy (too many requests waiting); "
+                                "retry after a short backoff", req.request_id)
+
+    def _switch_bounds(self, req: SwitchBoundsRequest) -> SwitchBoundsReply:
+        """W_x^(s), W_u^(s) (actuator_node.switching), rounded up under disclosure control."""
+        try:
+            sb = switch_bounds(self.model, np.array(req.A_p), np.array(req.B_p), req.ts, np.array(req.du_from),
+                               np.array(req.du_to), req.steps)
+        except ConfigError as exc:   # as in _error_sets: BAD_VALUE with the request's id (overflow, too slow)
+            raise ProtocolError(ErrorCode.BAD_VALUE, str(exc), req.request_id) from None
+        W_x, W_u, W_x_to, W_u_to = sb.W_x.tolist(), sb.W_u.tolist(), sb.W_x_to.tolist(), sb.W_u_to.tolist()
+        if not all(math.isfinite(w) for w in W_x_to + W_u_to + [v for row in W_x + W_u for v in row]):
+            raise ProtocolError(ErrorCode.INFEASIBLE, "no finite transition bound for these contracts and T_s",
+                                req.request_id)
+        d = self.disclosure
+        if d.round_digits is not None:   # outward, like the error sets
+            W_x, W_u = [d.bounds(w) for w in W_x], [d.bounds(w) for w in W_u]
+            W_x_to, W_u_to = d.bounds(W_x_to), d.bounds(W_u_to)
+        reply = SwitchBoundsReply(request_id=req.request_id, du_from=list(req.du_from), du_to=list(req.du_to),
+                                  ts=req.ts, W_x=W_x, W_u=W_u, W_x_to=W_x_to, W_u_to=W_u_to)
+        try:   # steps + 1 rows of n_p may not fit in a payload: TOO_LARGE with the request's id
+            encode(reply, revalidate=False)
+        except ProtocolError as exc:
+            raise ProtocolError(exc.code, exc.message, req.request_id) from None
+        return reply
 
     def _parse(self, payload: bytes) -> tuple[ErrorSetRequest, bytes]:
         """Decode and check an error-set request; returns it with its channel's cache key. Raises
@@ -329,11 +392,38 @@ class ActuatorService(BenchQueryables):
         d = self.disclosure
         if d.round_digits is not None:   # outward: the declared sets still contain the true ones
             W_x, W_u, W_xp, tail, horizon = d.bounds(W_x), d.bounds(W_u), None, d.bounds([tail])[0], d.horizon(horizon)
+        inter = {} if req.intersample is None else self._intersample(req, key, du)
         # built from validated inputs and checked values: no second validation pass
         reply = ErrorSetReply.model_construct(request_id=req.request_id, du_max=list(du), ts=req.ts, W_x=W_x,
                                               W_u=W_u, W_x_paper=W_xp, truncation=horizon, tail_bound=tail,
-                                              issuer_tag=issuer_tag(self._issuer, du, req.ts, W_x, W_u))
+                                              issuer_tag=issuer_tag(self._issuer, du, req.ts, W_x, W_u), **inter)
         return reply
+
+    def _intersample(self, req: ErrorSetRequest, key: bytes, du) -> dict:
+        """W_x_inter, W_u_inter for a request with ``intersample`` (actuator_node.intersample), from
+        gains cached per channel and number of cells; rounded up under disclosure control. The
+        issuer tag stays over (du_max, ts, W_x, W_u), the terms an acceptance repeats: these bounds
+        are a disclosure derived from the same request, not a term the actuator holds a loop to."""
+        ikey = key + b"|intersample|%d" % req.intersample
+        g = self._gains.get(ikey)
+        if g is None:
+            try:
+                g = intersample_gains(self.model, np.array(req.A_p), np.array(req.B_p), req.ts, req.intersample)
+                self._gains.put(ikey, g, g.Gx.nbytes + g.Gu.nbytes + 400)
+            except ConfigError as exc:
+                g = ProtocolError(ErrorCode.BAD_VALUE, str(exc))
+                self._gains.put(ikey, g, 800 + len(g.message))
+        if isinstance(g, ProtocolError):
+            raise ProtocolError(g.code, g.message, req.request_id)
+        wx, wu = intersample_bounds(g, np.array(du, float))
+        wx, wu = wx.tolist(), wu.tolist()
+        if not all(math.isfinite(w) and w >= 0 for row in wx + wu for w in row):
+            raise ProtocolError(ErrorCode.INFEASIBLE, "no finite inter-sample bound for this Delta U and T_s",
+                                req.request_id)
+        d = self.disclosure
+        if d.round_digits is not None:   # outward, like the error sets
+            wx, wu = [d.bounds(r) for r in wx], [d.bounds(r) for r in wu]
+        return {"W_x_inter": wx, "W_u_inter": wu}
 
     def _on_contract(self, payload: bytes) -> ContractAck:
         acc = decode(payload, ContractAcceptance)

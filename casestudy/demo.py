@@ -19,6 +19,8 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -68,6 +70,12 @@ def stop(proc: subprocess.Popen, timeout: float = 10.0) -> int:
     return proc.returncode
 
 
+def _has_switching(case: Path) -> bool:
+    from protocol.casefile import read_case_file
+
+    return read_case_file(case).switching is not None
+
+
 def print_short_table(doc: dict) -> None:
     """contract, size of C, reachable range of the first reference, violations, max ratio."""
     runs = doc["runs"]
@@ -81,12 +89,30 @@ def print_short_table(doc: dict) -> None:
     for r in runs:
         du = f"{r['du_max_deg']:.1f} deg" if r.get("du_max_deg") is not None else \
             ", ".join(f"{v:g}" for v in r["du_max"])
+        if r.get("contracts"):   # the switching design: its two contracts
+            du = "/".join((f"{np.rad2deg(c['du_max'][0]):.1f}" if r.get("du_max_deg") is not None
+                           else ", ".join(f"{v:g}" for v in c["du_max"])) for c in r["contracts"]) + \
+                (" deg" if r.get("du_max_deg") is not None else "")
         size = f"{r['rci_facets']} facets" if r.get("rci_method", "exact") == "exact" else f"{r['rci_facets']} rows (i)"
         rs = r[key][ref]
         rng = "-" if rs["min"] is None or rs["max"] is None else f"[{rs['min']:.4g}, {rs['max']:.4g}]"
         ratio = r["max_constraint_ratio"]
         print(f"{r['design'] + ' ' + du:>26} {size:>12} {rng:>24} {r['violations']:10d} "
               f"{(f'{ratio:9.4f}' if ratio < 100 else f'{ratio:9.2g}')}")
+
+
+def switching_line(r: dict) -> str:
+    """One line on the switching run: switch instants, and its response beside the fixed contracts'."""
+    sw = ", ".join(f"{s['from']}->{s['to']} at {s['t']:g} s" for s in r["switches"]) or "none"
+    first = r["response"][0] if r["response"] else None
+    parts = []
+    for c in r["compared"]:
+        rt = c["response"][0]["response_time"] if c["response"] else None
+        parts.append(f"{c['role']} alone {'never' if rt is None else f'{rt:.1f} s'}")
+    mine = "never" if first is None or first["response_time"] is None else f"{first['response_time']:.1f} s"
+    req = "" if first is None else f" to {first['requested']:g}"
+    return (f"\nswitching: switches {sw}; {r['violations']} violations; response{req}: {mine} "
+            f"({', '.join(parts)}); fig6_switching.png")
 
 
 def main(argv=None) -> int:
@@ -107,6 +133,10 @@ def main(argv=None) -> int:
     except ConfigError as exc:
         print(f"demo: error: {exc}", file=sys.stderr)
         return 2
+    if args.actuator is None:      # a composite case: one file per supplier (casestudy.composition)
+        from casestudy.composition import run_demo
+
+        return run_demo(args.case, args.out, args.realtime)
     t0 = time.perf_counter()
     a_port, c_port = free_port(), free_port()
     print(f"demo: actuator-node on tcp/127.0.0.1:{a_port}, controller-node on tcp/127.0.0.1:{c_port}", flush=True)
@@ -115,6 +145,8 @@ def main(argv=None) -> int:
         cmd = [sys.executable, "-m", "controller_node", "run", "--plant", str(args.case),
                "--connect", f"tcp/127.0.0.1:{a_port}", "--listen", f"tcp/127.0.0.1:{c_port}",
                "--out", str(args.out), "--wait", "30"]
+        if _has_switching(args.case):   # the case's switching design runs too (issue 9)
+            cmd += ["--designs", "robust,nominal,switching"]
         ctl = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=300)
     finally:
         a_status = stop(act)
@@ -124,6 +156,9 @@ def main(argv=None) -> int:
         return ctl.returncode
     doc = json.loads((args.out / "summary.json").read_text())
     print_short_table(doc)
+    for r in doc["runs"]:
+        if r["design"] == "switching":
+            print(switching_line(r))
     print(f"\ndemo: transport {doc['transport']}, results in {args.out}/, actuator stopped (status {a_status}), "
           f"{time.perf_counter() - t0:.1f} s")
     return 0 if a_status == 0 else 1

@@ -65,7 +65,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="seconds to wait for each reply or plant state (default 5)")
     run.add_argument("--controller-id", default="controller", help="this controller's id (default: controller)")
     run.add_argument("--designs", default="robust,nominal",
-                     help="comma-separated: robust (every contract of the case), nominal (default: both)")
+                     help="comma-separated: robust (every contract of the case), nominal, robust-intersample "
+                          "(the robust design with the constraints at every t, not only at the sampling "
+                          "instants), switching (the case's [switching] design, docs/math.md) "
+                          "(default: robust,nominal)")
     cg = run.add_mutually_exclusive_group()
     cg.add_argument("--contract", nargs="+", type=number_arg(), metavar="DU",
                     help="run one robust contract at this Delta u_max (command units, one value or one per "
@@ -77,7 +80,16 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--state-dir", metavar="DIR",
                      help="keep the agreed contract in DIR/contract.json; on restart resume it if the actuator "
                           "holds the same one, refuse loudly if not (one design only)")
+    run.add_argument("--substitution", choices=["refuse", "check", "renegotiate"], default="refuse",
+                     help="with --state-dir, when the actuator does not hold the stored contract (it was replaced "
+                          "or lost its state): refuse (default, exit 4); check whether its error sets for the "
+                          "agreed Delta U lie inside the agreed ones and its U_a contains the agreed U, then keep "
+                          "the contract and C, else refuse (exit 7); renegotiate: the same check, else negotiate "
+                          "a new contract (docs/selection.md, 'Substitution')")
     add_zenoh_args(run)
+    from .selection_cli import add_parser as _add_select
+
+    _add_select(sub)   # controller-node select (several suppliers: docs/selection.md)
     return ap
 
 
@@ -135,8 +147,11 @@ def _du_arg(values, m: int, flag: str, deg: bool) -> np.ndarray:
 def _plan(case, args) -> list[tuple[str, np.ndarray]]:
     """The designs to run: (kind, Delta u_max in command units)."""
     designs = [d.strip() for d in args.designs.split(",") if d.strip()]
-    if not designs or any(d not in ("robust", "nominal") for d in designs):
-        raise ConfigError(f"--designs: expected robust and/or nominal, got {args.designs!r}")
+    switching = "switching" in designs
+    designs = [d for d in designs if d != "switching"]
+    if (not designs and not switching) or any(d not in ("robust", "nominal", "robust-intersample") for d in designs):
+        raise ConfigError(f"--designs: expected robust, nominal, robust-intersample and/or switching, got "
+                          f"{args.designs!r}")
     m = case.plant.m
     if args.contract is not None:
         du_list = [_du_arg(args.contract, m, "--contract", False)]
@@ -153,6 +168,12 @@ def _plan(case, args) -> list[tuple[str, np.ndarray]]:
                 raise ConfigError(f"--designs nominal: {case.path} has no [negotiation] nominal_du_max")
         else:
             plan.append(("nominal", case.nominal_du_max))
+    if "robust-intersample" in designs:   # the constraints at every t (docs/math.md)
+        plan += [("robust-intersample", du) for du in du_list]
+    if switching:
+        if case.switching is None:
+            raise ConfigError(f"--designs switching: {case.path} has no [switching] table (docs/cases.md)")
+        plan.append(("switching", None))
     return plan
 
 
@@ -166,8 +187,10 @@ def _loop_id(case, design: str, du: np.ndarray) -> str:
     return f"{design}-{tag}-{int(time.time() * 1000) % 10**9}"[:64]
 
 
-def _resume(case, port, design, rep, decl):
-    """A stored contract as a NegotiationResult, with a certified C (refused otherwise)."""
+def _resume(case, port, design, rep, decl, basis=None):
+    """A stored contract as a NegotiationResult, with a certified C (refused otherwise). With a
+    ``basis`` (controller_node.substitution: the terms C was designed for, kept through a
+    substitution), C is built for its W_x, W_u and U; the contract keeps the reply's sets."""
     import time
 
     from .constraints import constraint_set
@@ -180,6 +203,9 @@ def _resume(case, port, design, rep, decl):
     W_x, W_u = np.array(rep.W_x), np.array(rep.W_u)
     du = np.array(rep.du_max)
     wx, wu = (W_x, W_u) if design == "robust" else (None, None)
+    if basis is not None:
+        lim = case.limits(decl.dc_gain, (basis.u_lo, basis.u_hi))
+        wx, wu = (basis.W_x, basis.W_u) if design == "robust" else (None, None)
     cs = constraint_set(model, lim, du, wx, wu)
     rci = rci_for(case, progress=False)(cs)
     if rci.empty:
@@ -216,14 +242,25 @@ def cmd_run(args) -> int:
     case = from_case_file(cf)
     quantity_names = list(LimitCheck.for_case(cf).names)
     plan = _plan(case, args)
+    comp = cf.composition          # several suppliers (controller_node.composition), or None
+    if comp is not None and args.id == "steering" and comp.bench:
+        args.id = comp.bench       # the default --id of a composite case: its bench, composition.bench
+    if comp is not None and args.state_dir:
+        raise ConfigError("--state-dir: not supported for a composite case (several suppliers' contracts)")
     try:
         keys = Keys(args.prefix, args.id)
         token_key = keys.controller_liveliness(args.controller_id)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
+    if args.substitution != "refuse" and not args.state_dir:
+        raise ConfigError(f"--substitution {args.substitution}: needs --state-dir (the stored contract to check a "
+                          "replaced actuator against)")
     if args.state_dir and len(plan) != 1:
         raise ConfigError("--state-dir: a stored contract is one contract; run one design "
                           "(--designs robust --contract X, or --designs nominal)")
+    if any(d == "switching" for d, _ in plan) and (args.state_dir or comp is not None):
+        raise ConfigError("--designs switching: holds two contracts of one actuator; not with --state-dir or a "
+                          "composite case")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = make_config(args.zenoh_config, args.listen, args.connect)
@@ -249,22 +286,56 @@ def cmd_run(args) -> int:
                   f"{args.connect or 'the configured endpoints'}?)", file=sys.stderr)
             return EXIT_NO_ACTUATOR
         watch = ActuatorWatch(session, keys)
-        port = ZenohActuatorPort(session, keys, args.timeout, retries=args.retries, controller_id=args.controller_id)
+        if comp is not None:
+            from .composition import ZenohCompositePort, wait_for_suppliers
+
+            gone = wait_for_suppliers(session, comp, args.prefix, args.wait)
+            if gone is not None:
+                print(f"controller-node: error: no supplier answered at {gone} within {args.wait:g} s (is its "
+                      "'actuator-node serve --id' running and reachable?)", file=sys.stderr)
+                return EXIT_NO_ACTUATOR
+            port = ZenohCompositePort(session, comp, args.prefix, keys, case.plant.n, args.timeout, args.retries,
+                                      args.controller_id, case.plant.input_names)
+        else:
+            port = ZenohActuatorPort(session, keys, args.timeout, retries=args.retries,
+                                     controller_id=args.controller_id)
         bench = ZenohBench(session, keys, args.timeout, watch=watch, busy_wait=args.wait)
         resumed = None
         fp = _channel_fingerprint(case)
         if args.state_dir:
             resumed, refusal = _stored_contract_matches(port, args.state_dir, fp)
+            refused_status = EXIT_NEGOTIATION
+            if refusal and args.substitution != "refuse":   # a replaced actuator (controller_node.substitution)
+                from .substitution import on_replacement
+
+                resumed, refusal, refused_status = on_replacement(case, port, args.state_dir, fp, args.substitution,
+                                                                  events, refusal)
             if refusal:
                 print(f"controller-node: error: {refusal}", file=sys.stderr)
-                return EXIT_NEGOTIATION
+                return refused_status
         for design, du in plan:
+            if design == "switching":        # issue 9: two contracts, switched during the loop
+                from .switch_loop import run_switching_zenoh
+
+                run, failure = run_switching_zenoh(case, port, bench, args.controller_id, quantity_names, events,
+                                                   _loop_id(case, "switching", case.switching.du_slow))
+                status = {None: 0, "actuator_lost": EXIT_ACTUATOR_LOST, "bench_protocol": EXIT_BENCH_PROTOCOL}[failure]
+                if run is not None:
+                    runs.append(run)
+                    t_neg += run["switching_build_seconds"]
+                    summary(complete=False)
+                if status:
+                    break
+                continue
             t0 = time.perf_counter()
             decl = port.declare()
             if resumed is not None:
                 cid, content = resumed
                 stored = ErrorSetReply.model_validate(content)
-                model, neg = _resume(case, port, design, stored, decl)
+                from .substitution import load_basis
+
+                # after a substitution C stays the one designed for the agreed terms (design.json)
+                model, neg = _resume(case, port, design, stored, decl, load_basis(args.state_dir, cid, fp))
                 ack = port.accept_reply(stored)      # the same contract again: it opens a new session
                 events.append(f"resumed contract {cid[:12]} from {args.state_dir}")
                 log.info("resumed contract %s from %s", cid[:12], args.state_dir)
@@ -274,6 +345,9 @@ def cmd_run(args) -> int:
                 if args.state_dir and ack.accepted:
                     rep = port.reply_for(neg.contract)
                     save_contract(args.state_dir, content_hash(rep), rep.model_dump(mode="json"), fp)
+                    from .substitution import basis_for, save_basis
+
+                    save_basis(args.state_dir, basis_for(neg.contract, content_hash(rep), decl.dc_gain, args.id), fp)
             if not ack.accepted:
                 raise RemoteError("REFUSED", ack.message)
             bench.bind(args.controller_id, port.session_key)
@@ -328,6 +402,9 @@ def cmd_run(args) -> int:
         bench.close()
         if runs:
             write_figures(out, runs, case)
+            from .switch_figure import write_switching_figures
+
+            write_switching_figures(out, runs, case)
         doc = summary(complete=status == 0)
         if runs:
             print_table(doc)
@@ -437,6 +514,10 @@ def main(argv=None) -> int:
     # progress lines of the long work (negotiation rounds, RCI sets) by default; every RCI
     # iteration with -v
     logging.getLogger("controller_node").setLevel(logging.DEBUG if verbose else logging.INFO)
+    if args.command == "select":
+        from .selection_cli import cmd_select
+
+        return run_command("controller-node", lambda: cmd_select(args))
     return run_command("controller-node", lambda: cmd_rci(args) if args.command == "rci" else cmd_run(args))
 
 

@@ -62,6 +62,7 @@ class CaseConfig:
     prune_max_seconds: float = 2.0
     report: dict = field(default_factory=dict)
     targets: str = "in_C"
+    switching: object = None    # protocol.casefile.SwitchingSpec ([switching], issue 9)
 
     # the vehicle case's symmetric form -----------------------------------------------------
     @property
@@ -149,7 +150,7 @@ def from_case_file(f: CaseFile) -> CaseConfig:
         nominal_du_max=f.nominal, ref_t=f.ref_t, t_end=f.t_end, references=f.references, weights=f.weights,
         rci_method=f.rci_method, rci_max_facets=f.rci_max_facets, rci_max_seconds=f.rci_max_seconds,
         mpc_solver=f.mpc_solver, prune=f.prune, prune_max_seconds=f.prune_max_seconds, report=f.report,
-        targets=f.targets,
+        targets=f.targets, switching=f.switching,
     )
 
 

@@ -124,6 +124,9 @@ class ConstraintSet:
     du_max: np.ndarray
     timing: str
     limits: Limits | None = None
+    #: the inter-sample rows' data (controller_node.intersample.IntersampleSpec); None: the paper's
+    #: constraints at the sampling instants only
+    intersample: object | None = None
 
 
 def constraint_set(model: IncrementalModel, limits: Limits, du_max, W_x=None, W_u=None,

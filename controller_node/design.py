@@ -22,7 +22,13 @@ from .plant import IncrementalModel
 from .rci import RCIPlanner
 from .target import TargetCalculator, TargetError
 
-__all__ = ["Design", "model_for", "negotiate_design", "build_controller", "rci_for", "signal_widths",
+#: the designs: the paper's robust one, the nominal one, and the robust one at every t (issue 9)
+DESIGNS = ("robust", "nominal", "robust-intersample")
+#: cells of [0, T_s] the intersample design asks the actuator's bounds for (its grid is the
+#: fewest of them, from 10 on, that keeps the interpolation margin within 1 % of each limit)
+INTERSAMPLE_GRID = 40
+
+__all__ = ["DESIGNS", "Design", "model_for", "negotiate_design", "build_controller", "rci_for", "signal_widths",
            "make_mpc"]
 
 
@@ -30,7 +36,7 @@ __all__ = ["Design", "model_for", "negotiate_design", "build_controller", "rci_f
 class Design:
     """One design ready to run: the agreed contract and C, the MPC, the targets and the loop."""
 
-    kind: str                 # "robust" or "nominal"
+    kind: str                 # one of DESIGNS
     model: IncrementalModel
     negotiation: NegotiationResult
     mpc: object               # controller_node.mpc.MPC or controller_node.implicit.TubeMPC
@@ -50,20 +56,25 @@ def model_for(case: CaseConfig, decl: Declaration) -> IncrementalModel:
     return model
 
 
-def rci_for(case: CaseConfig, progress: bool = True) -> RCIPlanner:
+def rci_for(case: CaseConfig, progress: bool = True, share: float = 1.0) -> RCIPlanner:
     """C from a constraint set with the case's method and budget ([controller] rci_*): one
-    :class:`RCIPlanner` per negotiation, so the budget covers all its rounds."""
-    budget = RCIBudget(max_facets=case.rci_max_facets, max_seconds=case.rci_max_seconds)
+    :class:`RCIPlanner` per negotiation, so the budget covers all its rounds. ``share`` scales the
+    time budget (the intersample design computes C twice per round: the sampled design's, then
+    the one with the inter-sample constraints)."""
+    budget = RCIBudget(max_facets=case.rci_max_facets, max_seconds=case.rci_max_seconds * share)
     return RCIPlanner(case.rci_method, case.Q, case.R, budget, progress)
 
 
 def negotiate_design(case: CaseConfig, port: ActuatorPort, du_max, kind: str = "robust",
                      decl: Declaration | None = None, progress: bool = True) -> tuple[IncrementalModel, NegotiationResult]:
-    """Steps 1-7 of Algorithm 1 for one contract of the case."""
+    """Steps 1-7 of Algorithm 1 for one contract of the case. ``kind``: ``"robust"`` (the paper's
+    design), ``"nominal"`` (no error sets) or ``"robust-intersample"`` (the robust design with the
+    constraints at every time t, :mod:`controller_node.intersample`)."""
     decl = port.declare() if decl is None else decl
     model = model_for(case, decl)
-    neg = negotiate(port, model, du_bar=du_max, robust=(kind == "robust"), limits=case.limits(decl.dc_gain),
-                    declaration=decl, rci=rci_for(case, progress))
+    kw = {"intersample": INTERSAMPLE_GRID} if kind == "robust-intersample" else {}
+    neg = negotiate(port, model, du_bar=du_max, robust=kind.startswith("robust"), limits=case.limits(decl.dc_gain),
+                    declaration=decl, rci=rci_for(case, progress, 2.0 if kw else 1.0), **kw)
     return model, neg
 
 

@@ -37,6 +37,7 @@ from .invariance import BudgetExceeded, RCIError, RCIResult, Unbounded, maximal_
 from .target import ray_max
 from .plant import IncrementalModel
 from .constraints import NoRoomError
+from .intersample import intersample_design
 
 __all__ = [
     "ActuatorPort",
@@ -72,6 +73,9 @@ class ErrorSetAnswer:
     W_x: np.ndarray
     W_u: np.ndarray
     W_x_paper: np.ndarray | None = None
+    #: intersample requests: one row of half-widths per cell of [0, T_s] (docs/math.md)
+    W_x_inter: np.ndarray | None = None
+    W_u_inter: np.ndarray | None = None
 
 
 class ActuatorPort(Protocol):
@@ -79,7 +83,8 @@ class ActuatorPort(Protocol):
 
     def declare(self) -> Declaration: ...
 
-    def error_sets(self, du_max: np.ndarray, ts: float, A_p: np.ndarray, B_p: np.ndarray) -> ErrorSetAnswer: ...
+    def error_sets(self, du_max: np.ndarray, ts: float, A_p: np.ndarray, B_p: np.ndarray,
+                   intersample: int | None = None) -> ErrorSetAnswer: ...
 
 
 class NegotiationError(RuntimeError):
@@ -97,6 +102,9 @@ class Contract:
     W_x: np.ndarray
     W_u: np.ndarray
     W_x_paper: np.ndarray | None
+    #: the actuator's bounds for every t between sampling instants (intersample designs only)
+    W_x_inter: np.ndarray | None = None
+    W_u_inter: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -131,6 +139,25 @@ def _check_answer(ans: ErrorSetAnswer, n_p: int, m: int) -> tuple[np.ndarray, np
     return W_x, W_u
 
 
+def _check_inter(ans, cells: int, n_p: int, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """The actuator's inter-sample bounds: present, one row per cell, finite, >= 0, and the last
+    cell's not below W_x (the sampling instant tau = T_s is one of the times it covers)."""
+    wx, wu = getattr(ans, "W_x_inter", None), getattr(ans, "W_u_inter", None)
+    if wx is None or wu is None:
+        raise NegotiationError("the actuator did not declare inter-sample error bounds (W_x_inter, W_u_inter); "
+                               "it cannot support an intersample design")
+    W_xi, W_ui = np.asarray(wx, float), np.asarray(wu, float)
+    if W_xi.shape != (cells, n_p) or W_ui.shape != (cells, m):
+        raise NegotiationError(f"actuator answered W_x_inter of shape {W_xi.shape} (want {(cells, n_p)}) and "
+                               f"W_u_inter of shape {W_ui.shape} (want {(cells, m)})")
+    if not (np.all(np.isfinite(W_xi)) and np.all(np.isfinite(W_ui))) or np.any(W_xi < 0) or np.any(W_ui < 0):
+        raise NegotiationError("actuator answered non-finite or negative inter-sample half-widths")
+    if np.any(W_xi[-1] < np.asarray(ans.W_x, float).ravel() * (1 - 1e-9)):
+        raise NegotiationError("the actuator's W_x_inter is below its W_x at the sampling instant; "
+                               "an inter-sample bound must cover the instant too")
+    return W_xi, W_ui
+
+
 def negotiate(
     port: ActuatorPort,
     model: IncrementalModel,
@@ -147,6 +174,7 @@ def negotiate(
     limits: Limits | None = None,
     declaration: Declaration | None = None,
     rci: Callable[[ConstraintSet], RCIResult] | None = None,
+    intersample: int | None = None,
 ) -> NegotiationResult:
     """Run Algorithm 1 and return the accepted contract with its (certified) RCI set.
 
@@ -170,6 +198,10 @@ def negotiate(
         gain to build ``model``); else ``port.declare()`` is called here.
     rci : builds C from a constraint set (default: the exact :func:`maximal_rci`); see
         :func:`controller_node.rci.compute_rci`. Only a certified, non-empty set is accepted.
+    intersample : constraints at every time t, not only at the sampling instants (needs
+        ``robust``): the actuator is asked for its inter-sample bounds as well and K gets the
+        rows of :mod:`controller_node.intersample` on a grid of this many intervals per period.
+        None: the paper's design.
     """
     t0 = time.perf_counter()
     sp = model.sampled
@@ -211,12 +243,19 @@ def negotiate(
 
     def evaluate(scale: float, du=None):
         du = du_bar * scale if du is None else du
-        ans = port.error_sets(du, sp.ts, sp.plant.A, sp.plant.B_physical)   # steps 4-5
+        if intersample:
+            ans = port.error_sets(du, sp.ts, sp.plant.A, sp.plant.B_physical, intersample=int(intersample))
+        else:
+            ans = port.error_sets(du, sp.ts, sp.plant.A, sp.plant.B_physical)   # steps 4-5
         W_x, W_u = _check_answer(ans, n_p, m)
         wx, wu = (W_x, W_u) if robust else (None, None)
+        inter = _check_inter(ans, int(intersample), n_p, m) if intersample else (None, None)
         try:
-            cs = constraint_set(model, lim, du, wx, wu)                  # step 6
-            rci = build_rci(cs)
+            if intersample:                                              # step 6, at every t
+                cs, rci = intersample_design(model, lim, du, wx, wu, *inter, build_rci)
+            else:
+                cs = constraint_set(model, lim, du, wx, wu)              # step 6
+                rci = build_rci(cs)
         except NoRoomError as exc:
             attempts.append(Attempt(du, W_x, W_u, False, str(exc), 0, 0.0, 0.0))
             return None
@@ -249,7 +288,8 @@ def negotiate(
         if not ok:
             return None
         contract = Contract(du, sp.ts, u_lo, u_hi, W_x, W_u,
-                            None if ans.W_x_paper is None else np.asarray(ans.W_x_paper, float))
+                            None if getattr(ans, "W_x_paper", None) is None else np.asarray(ans.W_x_paper, float),
+                            *inter)
         return contract, cs, rci
 
     menu = getattr(decl, "menu", None)

@@ -21,7 +21,7 @@ from protocol import (
     ErrorSetRequest, Keys, LoopStart, PlantState, ProtocolError, content_hash, decode, encode,
 )
 from protocol.auth import command_tag, request_tag, state_tag, tag_ok
-from protocol.messages import DEFAULT_CONTROLLER_ID, ContractQuery
+from protocol.messages import DEFAULT_CONTROLLER_ID, ContractQuery, SwitchBoundsReply, SwitchBoundsRequest
 
 from protocol.tap import tap
 
@@ -145,7 +145,7 @@ class ZenohActuatorPort:
         return Declaration(np.array(d.u_min), np.array(d.u_max),
                            None if d.dc_gain is None else np.array(d.dc_gain, dtype=float), menu)
 
-    def error_sets(self, du_max, ts, A_p, B_p) -> ErrorSetAnswer:
+    def error_sets(self, du_max, ts, A_p, B_p, intersample: int | None = None) -> ErrorSetAnswer:
         # Plain Python on the request path: it runs once per query on a cold cache, where each
         # numpy call costs more than the arithmetic (see make bench).
         du = [float(x) for x in np.ravel(du_max)]
@@ -160,16 +160,40 @@ class ZenohActuatorPort:
         # checked above; the actuator validates every request again on arrival
         prefix, n = self._rid
         self._rid = (prefix, n + 1)
+        inter = {} if intersample is None else {"intersample": int(intersample)}
         req = ErrorSetRequest.model_construct(request_id=f"{prefix}-{n}", du_max=du, ts=ts,
-                                              A_p=self._channel[2], B_p=self._channel[3])
+                                              A_p=self._channel[2], B_p=self._channel[3], **inter)
         t0 = time.perf_counter()
         rep = query(self.session, self.keys.error_sets, req, ErrorSetReply, self.timeout, self.retries)
         self.round_trips.append(time.perf_counter() - t0)
         if not rep.answers(req):
             raise RemoteError("BAD_VALUE", "error-set reply does not answer the request sent")
         self.replies[(tuple(du), ts)] = rep
-        return ErrorSetAnswer(np.array(rep.W_x), np.array(rep.W_u),
-                              None if rep.W_x_paper is None else np.array(rep.W_x_paper))
+        ans = ErrorSetAnswer(np.array(rep.W_x), np.array(rep.W_u),
+                             None if rep.W_x_paper is None else np.array(rep.W_x_paper))
+        if intersample is None:
+            return ans
+        # the inter-sample bounds ride along (controller_node.negotiation reads them by name)
+        return ErrorSetAnswer(ans.W_x, ans.W_u, ans.W_x_paper, np.array(rep.W_x_inter, float),
+                              np.array(rep.W_u_inter, float))
+
+    def switch_bounds(self, du_from, du_to, ts, A_p, B_p, steps: int) -> SwitchBoundsReply:
+        """The actuator's transition bounds W_x^(s), W_u^(s), s = 0 .. steps, for a switch from
+        Delta U = du_from to du_to (:class:`protocol.SwitchBoundsRequest`); the reply's ``W_x``,
+        ``W_u`` are lists of rows, one per s."""
+        prefix, n = self._rid
+        self._rid = (prefix, n + 1)
+        try:
+            req = SwitchBoundsRequest(request_id=f"{prefix}-{n}", du_from=[float(v) for v in np.ravel(du_from)],
+                                      du_to=[float(v) for v in np.ravel(du_to)], ts=float(ts),
+                                      A_p=np.asarray(A_p, float).tolist(), B_p=np.asarray(B_p, float).tolist(),
+                                      steps=int(steps))
+        except ValueError as exc:
+            raise ValueError(f"switch-bounds request: {exc}") from None
+        rep = query(self.session, self.keys.switch_bounds, req, SwitchBoundsReply, self.timeout, self.retries)
+        if not rep.answers(req):
+            raise RemoteError("BAD_VALUE", "switch-bounds reply does not answer the request sent")
+        return rep
 
     def reply_for(self, contract: Contract) -> ErrorSetReply:
         """The actuator's reply that a contract was built from."""

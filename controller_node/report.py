@@ -84,9 +84,15 @@ def run_record(design: str, neg, mpc, loop, trace: dict, truth: dict, case, mpc_
     P = case.plant
     method = getattr(rci, "method", "exact")
     names = list(truth.get("names") or (list(P.output_names) + list(P.input_names)))
-    robust = design == "robust"
+    robust = design.startswith("robust")
     in_deg = case.contracts_unit == "deg"
     rec = {"design": design}
+    spec = getattr(neg.constraints, "intersample", None)
+    # the constraints hold at every t (issue 9): only the intersample design says so
+    rec["intersample_guarantee"] = spec is not None
+    if spec is not None:
+        rec["W_x_inter"], rec["W_u_inter"] = spec.W_x_inter, spec.W_u_inter
+        rec["intersample_grid"], rec["intersample_margin"] = spec.grid, spec.margin
     if in_deg:
         rec["du_max_deg"] = float(np.rad2deg(c.du_max[0]))
         rec["du_max_rad"] = c.du_max
@@ -383,18 +389,23 @@ def print_table(doc: dict, file=None) -> None:
         return
     ref = next(iter(runs[0].get("reachable_setpoints", {})), None)
     key = "holdable_setpoints" if runs[0].get("targets") == "holdable" else "reachable_setpoints"
-    print(f"{'design':8} {'du_max':>14} {'W_x':>22} {'W_u':>14} {'C':>9} {'C ms':>7} "
+    dw = max([8] + [len(r["design"]) for r in runs])
+    print(f"{'design':{dw}} {'du_max':>14} {'W_x':>22} {'W_u':>14} {'C':>9} {'C ms':>7} "
           f"{(ref or 'ref') + (' holdable' if key.startswith('hold') else ' range'):>20} {'viol':>4} {'max ratio':>9} {'inter':>6} {'infeas':>6}", file=file)
     for r in runs:
         du = f"{r['du_max_deg']:.2f}d" if r.get("du_max_deg") is not None else \
             ",".join(f"{v:.3g}" for v in r["du_max"])
+        if r.get("contracts"):      # the switching design: fast/far-reaching (W, C: the latter's)
+            du = "/".join((f"{np.rad2deg(c['du_max'][0]):.2f}" if r.get("du_max_deg") is not None else
+                           ",".join(f"{v:.3g}" for v in c["du_max"])) for c in r["contracts"]) + \
+                ("d" if r.get("du_max_deg") is not None else "")
         wx = ", ".join(f"{w:.4g}" for w in r["W_x"])
         wu = ", ".join(f"{w:.4g}" for w in r["W_u"])
         kind = "" if r.get("rci_method", "exact") == "exact" else "i"
         rs = r.get(key, {}).get(ref, {})
         lo, hi = rs.get("min"), rs.get("max")
         rng = "-" if lo is None or hi is None else f"[{lo:.4g}, {hi:.4g}]"
-        print(f"{r['design']:8} {du:>14} {wx:>22} {wu:>14} {r['rci_facets']:>8d}{kind or ' '} "
+        print(f"{r['design']:{dw}} {du:>14} {wx:>22} {wu:>14} {r['rci_facets']:>8d}{kind or ' '} "
               f"{1e3 * r['rci_seconds']:7.1f} {rng:>20} {r['violations']:4d} {_ratio(r['max_constraint_ratio']):>9} "
               f"{_ratio(r['intersample_max_ratio'], 3):>6} {r['infeasible_steps']:6d}", file=file)
 

@@ -32,7 +32,10 @@ from .messages import (
     Message,
     PlantState,
     ProtocolMessage,
+    SwitchBoundsReply,
+    SwitchBoundsRequest,
 )
+from . import composition as _composition  # noqa: E402,F401  (registers CompositeAcceptance in MESSAGE_TYPES)
 
 __all__ = [
     "MAX_PAYLOAD_BYTES",
@@ -55,6 +58,8 @@ __all__ = [
     "PlantState",
     "ProtocolError",
     "ProtocolMessage",
+    "SwitchBoundsReply",
+    "SwitchBoundsRequest",
     "check_id",
     "check_prefix",
     "content_hash",

@@ -28,7 +28,7 @@ NAME_PATTERN = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 #: Top-level keys of a case file. ``parameters`` (and ``vehicle``, the vehicle case's name for it)
 #: is free-form documentation of the physical parameters; nothing reads it.
 TOP_LEVEL_KEYS = ("case", "description", "source", "plant", "constraints", "controller", "negotiation",
-                  "reference", "report", "parameters", "vehicle")
+                  "reference", "report", "parameters", "vehicle", "composition", "switching")
 PLANT_KEYS = ("A", "B", "C", "D", "state_names", "input_names", "output_names", "state_units",
               "input_units", "output_units")
 CONSTRAINT_KEYS = ("u_min", "u_max", "y_min", "y_max", "x_min", "x_max", "H_y", "h_y")
@@ -245,6 +245,10 @@ class CaseFile:
     weights: dict = field(default_factory=dict)
     report: dict = field(default_factory=dict)
     targets: str = "in_C"      # equilibria the target calculator may pick: "in_C" or "holdable"
+    #: which supplier drives which input channel (protocol.composition; None: one actuator)
+    composition: object = None
+    #: [switching] (optional, issue 9): the contracts of the switching design and its reference
+    switching: object = None
 
     @property
     def symmetric_outputs(self) -> bool:
@@ -361,8 +365,62 @@ def parse_case(doc: dict, path: str = "") -> CaseFile:
         ts=ts, horizon=N, Q=Q, R=R, rci_method=rci_method, rci_max_facets=facets, rci_max_seconds=rci_s,
         mpc_solver=solver, prune=prune, prune_max_seconds=prune_s, contracts=contracts, contracts_unit=unit,
         nominal=nominal, ref_t=ref_t, t_end=t_end, references=refs, weights=weights, report=dict(rep),
-        targets=targets,
+        targets=targets, composition=_composition(doc, input_names, m),
+        switching=_switching(doc, m, input_units, refs, state_names, output_names, input_names),
     )
+
+
+@dataclass(frozen=True, eq=False)
+class SwitchingSpec:
+    """[switching]: the fast contract (larger Delta U) and the far-reaching one (smaller), and the
+    reference of the switching run (``ref_t``, ``t_end``, ``references``; the case's own if the
+    table gives none)."""
+
+    du_fast: np.ndarray
+    du_slow: np.ndarray
+    ref_t: np.ndarray | None
+    t_end: float | None
+    references: tuple | None
+
+
+def _switching(doc: dict, m: int, input_units, refs, states, outputs, inputs) -> SwitchingSpec | None:
+    """[switching] (optional, issue 9; docs/cases.md): ``du_max`` or ``du_max_deg`` = [fast, far-reaching]
+    (two contracts, like [negotiation]), and optionally its own reference: ``t``, ``t_end`` and one
+    list per signal of [reference]."""
+    if "switching" not in doc:
+        return None
+    w = _table(doc, "switching")
+    names = [s.name for s in refs]
+    _check_keys(w, ("du_max", "du_max_deg", "t", "t_end", *names), "switching.")
+    try:
+        contracts, _ = _contracts({k: w[k] for k in ("du_max", "du_max_deg") if k in w}, m, input_units)
+    except ConfigError as exc:
+        raise ConfigError(str(exc).replace("negotiation.", "switching.").replace("negotiation:", "switching:")) from None
+    if len(contracts) != 2:
+        raise ConfigError(f"switching.du_max: expected two contracts, [fast, far-reaching], got {len(contracts)}")
+    fast, slow = contracts
+    if np.any(slow > fast) or np.all(slow == fast):
+        raise ConfigError("switching.du_max: the second (far-reaching) contract must be smaller than the first (fast) "
+                          "one in every input, and not equal to it")
+    own = [k for k in ("t", "t_end", *names) if k in w]
+    if not own:
+        return SwitchingSpec(fast, slow, None, None, None)
+    missing = [k for k in ("t", "t_end", *names) if k not in w]
+    if missing:
+        raise ConfigError(f"switching.{missing[0]}: missing; a reference of its own needs t, t_end and "
+                          f"{', '.join(names)}")
+    try:
+        ref_t, t_end, srefs, _ = _reference({k: w[k] for k in ("t", "t_end", *names)}, states, outputs, inputs)
+    except ConfigError as exc:
+        raise ConfigError(str(exc).replace("reference.", "switching.")) from None
+    return SwitchingSpec(fast, slow, ref_t, t_end, tuple(srefs))
+
+
+def _composition(doc: dict, input_names, m: int):
+    """[composition] (optional): the suppliers of a composite plant, checked (protocol.composition)."""
+    from .composition import parse_composition
+
+    return parse_composition(doc.get("composition"), input_names, m)
 
 
 def _reference(r: dict, states, outputs, inputs):

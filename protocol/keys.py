@@ -4,6 +4,7 @@ Layout, for prefix ``cascade`` and actuator ``steering``::
 
     cascade/actuator/steering/declaration    ActuatorDeclaration (queryable)
     cascade/actuator/steering/error_sets     ErrorSetRequest -> ErrorSetReply (queryable)
+    cascade/actuator/steering/switch_bounds  SwitchBoundsRequest -> SwitchBoundsReply (queryable)
     cascade/actuator/steering/contract       ContractAcceptance -> ContractAck (queryable)
     cascade/actuator/steering/alive          actuator liveliness token
     cascade/actuator/steering/bench/state    PlantState (published by the bench)
@@ -114,6 +115,11 @@ class Keys:
         return f"{self.actuator}/error_sets"
 
     @property
+    def switch_bounds(self) -> str:
+        """Queryable: :class:`SwitchBoundsRequest` in, :class:`SwitchBoundsReply` out (issue 9)."""
+        return f"{self.actuator}/switch_bounds"
+
+    @property
     def contract(self) -> str:
         """Queryable: :class:`ContractAcceptance` in, :class:`ContractAck` out."""
         return f"{self.actuator}/contract"
@@ -162,6 +168,12 @@ class Keys:
     def all(self) -> str:
         """Everything under the prefix: ``<prefix>/**``."""
         return f"{self.prefix}/**"
+
+    @property
+    def any_actuator_liveliness(self) -> str:
+        """Matches every actuator's liveliness token: ``<prefix>/actuator/*/alive`` (discovery of
+        all suppliers under the prefix, ``controller-node select``)."""
+        return f"{self.prefix}/actuator/*/alive"
 
     @property
     def any_controller_liveliness(self) -> str:

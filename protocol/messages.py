@@ -49,6 +49,8 @@ MAX_TEXT_LENGTH = 1024
 """Longest free-text message (characters)."""
 
 MAX_INDEX = 2**63 - 1
+#: Most cells of [0, T_s] an error-set request may ask inter-sample bounds for.
+MAX_INTERSAMPLE_CELLS = 64
 """Largest sequence number or sampling index (fits a msgpack int64)."""
 
 VIOLATION_TOL = 1e-9
@@ -302,6 +304,9 @@ class ErrorSetRequest(ProtocolMessage):
     ts: Positive
     A_p: Matrix
     B_p: Matrix
+    #: ask also for the inter-sample bounds, one row per cell of this many equal cells of [0, T_s]
+    #: (docs/math.md, "Constraints between samples"); None (omitted on the wire): the paper's sets only
+    intersample: Optional[Annotated[int, Strict(), Field(ge=1, le=MAX_INTERSAMPLE_CELLS)]] = None
 
     @model_validator(mode="after")
     def _check(self) -> "ErrorSetRequest":
@@ -312,6 +317,19 @@ class ErrorSetRequest(ProtocolMessage):
         for i, row in enumerate(self.B_p):
             _check_length(f"B_p[{i}]", row, m, "entries of du_max")
         return self
+
+    @field_validator("intersample", mode="before")
+    @classmethod
+    def _no_bool(cls, v):
+        if isinstance(v, bool):   # msgpack true is not a number of cells
+            raise PydanticCustomError("int_type", "Input should be a valid integer (got a boolean)")
+        return v
+
+    def model_dump(self, **kwargs) -> dict:
+        """The wire form, without ``intersample`` when it is None: a paper request keeps its bytes.
+        (Not a wrap serializer: that would turn a mutated NaN into None before the re-validation
+        of :func:`protocol.codec.encode` can name it.)"""
+        return _omit_none(super().model_dump(**kwargs), "intersample")
 
     @property
     def n_states(self) -> int:
@@ -345,17 +363,28 @@ class ErrorSetReply(ProtocolMessage):
     truncation: Annotated[int, Strict(), Field(ge=0, le=MAX_INDEX)]
     tail_bound: NonNegative
     issuer_tag: Optional[Auth] = None
+    #: inter-sample bounds (requests with ``intersample``): row c bounds |w_x(k, tau)| and the plant
+    #: input's distance from the segment between v(k) and u(k) for tau in cell c of [0, T_s]
+    W_x_inter: Optional[Annotated[list[NonNegStateVector], Field(min_length=1, max_length=MAX_INTERSAMPLE_CELLS)]] = None
+    W_u_inter: Optional[Annotated[list[NonNegInputVector], Field(min_length=1, max_length=MAX_INTERSAMPLE_CELLS)]] = None
 
     @model_validator(mode="after")
     def _check(self) -> "ErrorSetReply":
         _check_length("W_u", self.W_u, len(self.du_max), "entries of du_max")
         if self.W_x_paper is not None:
             _check_length("W_x_paper", self.W_x_paper, len(self.W_x), "entries of W_x")
+        if (self.W_x_inter is None) != (self.W_u_inter is None):
+            raise ValueError("W_x_inter and W_u_inter come together (both or neither)")
+        if self.W_x_inter is not None:
+            _check_length("W_u_inter", self.W_u_inter, len(self.W_x_inter), "rows of W_x_inter")
+            for c, (rx, ru) in enumerate(zip(self.W_x_inter, self.W_u_inter)):
+                _check_length(f"W_x_inter[{c}]", rx, len(self.W_x), "entries of W_x")
+                _check_length(f"W_u_inter[{c}]", ru, len(self.du_max), "entries of du_max")
         return self
 
     @model_serializer(mode="wrap")
     def _omit(self, handler):
-        return _omit_none(handler(self), "issuer_tag")
+        return _omit_none(handler(self), "issuer_tag", "W_x_inter", "W_u_inter")
 
     def answers(self, request: ErrorSetRequest) -> bool:
         """Tell whether this reply belongs to ``request`` and fits its sizes."""
@@ -364,6 +393,8 @@ class ErrorSetReply(ProtocolMessage):
             and self.du_max == request.du_max
             and self.ts == request.ts
             and len(self.W_x) == request.n_states
+            and (request.intersample is None or (self.W_x_inter is not None
+                                                 and len(self.W_x_inter) == request.intersample))
         )
 
 
@@ -510,6 +541,79 @@ class LoopStart(ProtocolMessage):
         return self.controller_id or DEFAULT_CONTROLLER_ID
 
 
+#: the longest transition a switch-bounds request may ask for (samples after the switch). The reply
+#: has steps + 1 rows, and every decoder reads at most 64 entries per array (protocol.codec), so 63
+#: (the switching design asks for 60: controller_node.switch_loop.MAX_DWELL)
+MAX_SWITCH_STEPS = 63
+
+
+class SwitchBoundsRequest(ProtocolMessage):
+    """The controller asks how large the prediction error can be right after it switches from
+    contract Delta U_from to contract Delta U_to (issue 9; docs/math.md, "Switching contracts").
+
+    The error remembers past steps (w_x(k) = sum_t H_t Delta u(k - t)), so for s samples after a
+    switch to a smaller Delta U the target contract's W_x does not hold yet. The actuator answers
+    with the bounds W_x^(s), W_u^(s) for s = 0 .. ``steps``. The plant channel and T_s are those of
+    :class:`ErrorSetRequest`.
+    """
+
+    kind: Literal["switch_bounds_request"] = "switch_bounds_request"
+    request_id: Identifier
+    du_from: StepBox
+    du_to: StepBox
+    ts: Positive
+    A_p: Matrix
+    B_p: Matrix
+    steps: Annotated[int, Strict(), Field(ge=0, le=MAX_SWITCH_STEPS)]
+
+    @model_validator(mode="after")
+    def _check(self) -> "SwitchBoundsRequest":
+        n_p, m = len(self.A_p), len(self.du_to)
+        _check_length("du_from", self.du_from, m, "entries of du_to")
+        for i, row in enumerate(self.A_p):
+            _check_length(f"A_p[{i}]", row, n_p, "A_p must be square")
+        _check_length("B_p", self.B_p, n_p, "rows of A_p")
+        for i, row in enumerate(self.B_p):
+            _check_length(f"B_p[{i}]", row, m, "entries of du_to")
+        return self
+
+
+class SwitchBoundsReply(ProtocolMessage):
+    """The actuator's transition bounds: ``W_x[s]``, ``W_u[s]`` are half-widths of the boxes that
+    contain w_x(k0 + s), w_u(k0 + s) for a switch at k0 from ``du_from`` to ``du_to``, s = 0 ..
+    steps (same units as :class:`ErrorSetReply`). ``W_x_to``, ``W_u_to`` are the target
+    contract's own W (the limit as s grows). Every s > steps is bounded by the larger of the last
+    row and ``W_x_to``, ``W_u_to`` (the true bound is monotone in s: decreasing after a switch to a
+    smaller Delta U, increasing towards W_to after a switch to a larger one)."""
+
+    kind: Literal["switch_bounds_reply"] = "switch_bounds_reply"
+    request_id: Identifier
+    du_from: StepBox
+    du_to: StepBox
+    ts: Positive
+    W_x: Annotated[list[NonNegStateVector], Field(min_length=1, max_length=MAX_SWITCH_STEPS + 1)]
+    W_u: Annotated[list[NonNegInputVector], Field(min_length=1, max_length=MAX_SWITCH_STEPS + 1)]
+    W_x_to: NonNegStateVector
+    W_u_to: NonNegInputVector
+
+    @model_validator(mode="after")
+    def _check(self) -> "SwitchBoundsReply":
+        _check_length("W_u", self.W_u, len(self.W_x), "entries of W_x (one per step)")
+        n, m = len(self.W_x_to), len(self.du_to)
+        _check_length("du_from", self.du_from, m, "entries of du_to")
+        _check_length("W_u_to", self.W_u_to, m, "entries of du_to")
+        for s, (wx, wu) in enumerate(zip(self.W_x, self.W_u)):
+            _check_length(f"W_x[{s}]", wx, n, "entries of W_x_to")
+            _check_length(f"W_u[{s}]", wu, m, "entries of du_to")
+        return self
+
+    def answers(self, request: SwitchBoundsRequest) -> bool:
+        """Tell whether this reply belongs to ``request`` and fits its sizes."""
+        return (self.request_id == request.request_id and self.du_from == request.du_from
+                and self.du_to == request.du_to and self.ts == request.ts
+                and len(self.W_x) == request.steps + 1 and len(self.W_x_to) == len(request.A_p))
+
+
 class ContractQuery(ProtocolMessage):
     """Which contract does the actuator hold for ``controller_id``? (payload of ``contract/current``;
     an empty payload asks for the default controller id ``controller``)."""
@@ -562,6 +666,8 @@ MESSAGE_TYPES: dict[str, type[ProtocolMessage]] = {
         LoopStart,
         ContractQuery,
         BenchReport,
+        SwitchBoundsRequest,
+        SwitchBoundsReply,
     )
 }
 """Every message class, by its ``kind``."""
@@ -579,6 +685,8 @@ Message = Annotated[
         LoopStart,
         ContractQuery,
         BenchReport,
+        SwitchBoundsRequest,
+        SwitchBoundsReply,
     ],
     Field(discriminator="kind"),
 ]

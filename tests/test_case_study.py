@@ -31,8 +31,13 @@ def test_outputs_written(summary):
         assert keys <= set(r)
         A, b = np.array(r["rci"]["A"]), np.array(r["rci"]["b"])
         assert A.shape == (r["rci_facets"], 3) and b.shape == (r["rci_facets"],)
-    assert [(r["design"], round(r["du_max_deg"], 2)) for r in on_disk["runs"]] == \
-        [("robust", 0.1), ("robust", 0.2), ("robust", 0.3), ("robust", 0.4), ("robust", 0.5), ("nominal", 0.3)]
+    assert [(r["design"], round(r["du_max_deg"], 2)) for r in on_disk["runs"] if r["design"] in ("robust", "nominal")] \
+        == [("robust", 0.1), ("robust", 0.2), ("robust", 0.3), ("robust", 0.4), ("robust", 0.5), ("nominal", 0.3)]
+    # the constraints at every t (docs/math.md, "Constraints between samples"): one per contract
+    inter = [r for r in on_disk["runs"] if r["design"] == "robust-intersample"]
+    assert [round(r["du_max_deg"], 2) for r in inter] == [0.1, 0.2, 0.3, 0.4, 0.5]
+    assert all(r["intersample_guarantee"] and r["intersample_max_ratio"] <= 1.0 for r in inter)
+    assert not any(r["intersample_guarantee"] for r in on_disk["runs"] if r["design"] in ("robust", "nominal"))
 
 
 def test_no_robust_design_violates_a_constraint(summary):

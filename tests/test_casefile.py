@@ -109,7 +109,9 @@ def test_asymmetric_infinite_and_polytopic_bounds(tmp_path):
 def test_contracts_in_command_units_and_several_references(tmp_path):
     p = variant(tmp_path, [(r"^du_max_deg = .*$", "du_max = [[0.002], [0.004]]"),
                            (r"^nominal_du_max_deg = .*$", "nominal_du_max = [0.003]"),
-                           (r"^yaw_rate = .*$", "yaw_rate = [0.0, 0.1, 0.3, -0.2]\nalpha_r = [0.0, 0.0, 0.01, 0.0]")],
+                           (r"^yaw_rate = .*$", "yaw_rate = [0.0, 0.1, 0.3, -0.2]\nalpha_r = [0.0, 0.0, 0.01, 0.0]"),
+                           # the switching run's own reference names every referenced signal too
+                           (r"^yaw_rate = \[0.0, 0.275, -0.1\]$", "yaw_rate = [0.0, 0.275, -0.1]\nalpha_r = [0.0, 0.0, 0.0]")],
                 append="\n[reference.weights]\nyaw_rate = 2.0\ndelta = 0.5\n")
     c = load_case(p)
     assert c.contracts_unit == "command"
@@ -157,3 +159,26 @@ h1 = [0.0, 1.0]
     P = c.model_plant([2.0, -4.0])
     np.testing.assert_allclose(P.B, [[2.0, 0.0], [0.0, -4.0]])
     np.testing.assert_allclose(P.B_physical, c.plant.B)
+
+
+def test_switching_table(tmp_path):
+    """[switching] (issue 9): two contracts, the second smaller; its own reference all or nothing."""
+    c = load_case(variant(tmp_path))
+    assert np.allclose(np.rad2deg(c.switching.du_fast), [0.5]) and np.allclose(np.rad2deg(c.switching.du_slow), [0.1])
+    assert c.switching.t_end == 20.0 and c.switching.references[0].values.tolist() == [0.0, 0.275, -0.1]
+    cases = [
+        ((r"^du_max_deg = \[0.5, 0.1\].*$", "du_max_deg = [0.1, 0.5]"), "smaller than the first"),
+        ((r"^du_max_deg = \[0.5, 0.1\].*$", "du_max_deg = [0.5, 0.1, 0.05]"), "expected two contracts"),
+        ((r"^du_max_deg = \[0.5, 0.1\].*$", "du_max_deg = [0.5, -0.1]"), "switching.du_max_deg[1]"),
+        ((r"^t_end = 20.0$", "t_ned = 20.0"), "did you mean 't_end'"),
+        ((r"^yaw_rate = \[0.0, 0.275, -0.1\]$", "yaw_rate = [0.0, 0.275]"), "switching.yaw_rate"),
+        ((r"^yaw_rate = \[0.0, 0.275, -0.1\]$", "yawrate = [0.0, 0.275, -0.1]"), "yawrate"),
+    ]
+    for edit, text in cases:
+        msg = error_of(variant(tmp_path, [edit]))
+        assert text in msg, msg
+    # no reference of its own: the case's [reference]
+    p = variant(tmp_path, [(r"^t = \[0.0, 0.5, 12.0\]\n", ""), (r"^yaw_rate = \[0.0, 0.275, -0.1\]\n", ""),
+                           (r"^t_end = 20.0\n", "")])
+    assert load_case(p).switching.ref_t is None
+

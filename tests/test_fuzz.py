@@ -18,10 +18,14 @@ The oracles:
   payload does not decode as the key's request (``protocol.decode``, the spec), the code and request
   id are the decoder's. A payload that does decode is a valid request and gets the answer a model of
   the node (:class:`NodeOracle`) says it must: an ``ErrorSetReply`` equal to the in-process
-  ``error_sets`` reference; a contract acknowledged (with a fresh session key) or refused as unknown
-  or ``CONFLICT``; a reset or report refused ``FORBIDDEN`` without the tag of a session held for its
-  controller id, ``CONFLICT`` while another session's loop runs or for another session's loop id, else
-  a ``PlantState`` at k = 0 tagged with the session's key, or a report with the counts the model has;
+  ``error_sets`` reference; a ``SwitchBoundsReply`` that answers the request, its rows equal to the
+  in-process ``switch_bounds`` (W_x_to, W_u_to to the error sets for du_to), or a refusal with the
+  request's id (``BAD_DIMENSIONS`` for m inputs, ``BAD_VALUE`` for a channel the gains refuse,
+  ``INFEASIBLE``, ``TOO_LARGE`` for steps + 1 rows over the payload limit); a contract acknowledged
+  (with a fresh session key) or refused as unknown or ``CONFLICT``; a reset or report refused
+  ``FORBIDDEN`` without the tag of a session held for its controller id, ``CONFLICT`` while another
+  session's loop runs or for another session's loop id, else a ``PlantState`` at k = 0 tagged with
+  the session's key, or a report with the counts the model has;
 * acceptances are judged exactly: the node keeps no reply, it checks the reply's ``issuer_tag``
   (``protocol.auth.issuer_tag`` under a secret of its process, over du_max, ts, W_x and W_u), so an
   acceptance is genuine iff it repeats the four fields of SOME reply the node sent (any time, to any
@@ -33,9 +37,10 @@ The oracles:
   carries a tag, the same for the same four fields and another for others. However many requesters
   and replies came before (a crowd of ids one peer can make in a second, a flood of one requester),
   every reply stays acceptable;
-* a valid error-set request (and its contract acceptance) every 50 fuzz payloads gets the
-  reference W_x, with the session rules around it (a contract cannot change under its running loop;
-  the report ends the loop and frees the bench);
+* a valid switch-bounds and error-set request (and its contract acceptance) every 50 fuzz payloads
+  get the reference bounds and W_x, with the session rules around it (a contract cannot change under
+  its running loop; the report ends the loop and frees the bench); switch_rules and a burst through
+  the fair queue (BUSY) reach every switch-bounds refusal of the node once;
 * the new optional fields (``auth``, ``controller_id``, ``issuer_tag``) get a fuzz of their own: a
   value of the wrong length, alphabet or type is refused by the decoder (``BAD_VALUE`` /
   ``BAD_FIELDS``) and by the node with the same code, never ``INTERNAL``; a well-formed but wrong tag is ``FORBIDDEN``, on a
@@ -48,7 +53,8 @@ The oracles:
   exits 0 with the same verdicts as a clean run, dropping every state without its session's tag;
 * the actuator never logs a traceback and stops on SIGTERM with status 0.
 
-Bugs found while writing this file are fixed; their reproducers stay at the end as regression tests.
+Bugs found while writing this file are fixed; their reproducers stay at the end as regression tests
+(one was not, outside the node: test_regression_the_longest_switch_reply_decodes).
 """
 
 from __future__ import annotations
@@ -75,15 +81,19 @@ from hypothesis import HealthCheck, Phase, given, settings, strategies as st
 from actuator_node.error_sets import error_sets
 from actuator_node.model import load_actuator
 from actuator_node.service import LOOP_IDLE_SECONDS, LOOPS_KEPT, SESSIONS_KEPT
+from actuator_node.switching import switch_bounds
 from casestudy.demo import _env, free_port, start_actuator, stop
 from protocol import (
     MESSAGE_TYPES, ActuatorDeclaration, BenchReport, Command, ContractAck, ContractAcceptance, ErrorCode,
-    ErrorReply, ErrorSetReply, ErrorSetRequest, Keys, LoopStart, PlantState, ProtocolError, content_hash,
-    decode, encode,
+    ErrorReply, ErrorSetReply, ErrorSetRequest, Keys, LoopStart, PlantState, ProtocolError, SwitchBoundsReply,
+    SwitchBoundsRequest, content_hash, decode, encode,
 )
 from protocol.auth import command_tag, request_tag, state_tag, tag_ok
 from protocol.codec import MAX_PAYLOAD_BYTES
-from protocol.messages import DEFAULT_CONTROLLER_ID, ID_PATTERN, MAX_INDEX, MAX_TEXT_LENGTH, ContractQuery
+from protocol.config import ConfigError
+from protocol.messages import (
+    DEFAULT_CONTROLLER_ID, ID_PATTERN, MAX_INDEX, MAX_SWITCH_STEPS, MAX_TEXT_LENGTH, ContractQuery,
+)
 
 from helpers import ACTUATOR, CASE, wait_alive, zenoh_session
 
@@ -132,6 +142,13 @@ def _big_request() -> ErrorSetRequest:
     n = 50
     A = -np.diag(np.linspace(1.0, 8.0, n)) + 0.05 * np.eye(n, k=1)
     return _request("big-50", A=A.tolist(), B=np.ones((n, 1)).tolist())
+
+
+def _switch_request(rid: str = "sw", du_from=(DU,), du_to=(DU / 3,), steps: int = 40, ts: float = TS, A=None,
+                    B=None) -> SwitchBoundsRequest:
+    """A switch from Delta U = du_from to du_to on the case's plant channel (or A, B)."""
+    return SwitchBoundsRequest(request_id=rid, du_from=list(du_from), du_to=list(du_to), ts=ts, steps=steps,
+                               A_p=PLANT["A"] if A is None else A, B_p=PLANT["B"] if B is None else B)
 
 
 def _dict(msg) -> dict:
@@ -429,6 +446,33 @@ def _reference(req: ErrorSetRequest):
     return _REFERENCE_CACHE[key]
 
 
+_SWITCH_CACHE: dict = {}
+
+
+def _switch_reference(req: SwitchBoundsRequest):
+    """The in-process ``switch_bounds`` for a decoded request with m inputs, or the ConfigError it
+    raises (an overflowing channel, an actuator too slow for ts); cached per request less its id."""
+    key = (json.dumps(req.A_p), json.dumps(req.B_p), req.ts, tuple(req.du_from), tuple(req.du_to), req.steps)
+    if key not in _SWITCH_CACHE:
+        try:
+            with np.errstate(all="ignore"):
+                _SWITCH_CACHE[key] = switch_bounds(MODEL, np.array(req.A_p), np.array(req.B_p), req.ts,
+                                                   np.array(req.du_from), np.array(req.du_to), req.steps)
+        except ConfigError as exc:
+            _SWITCH_CACHE[key] = exc
+    return _SWITCH_CACHE[key]
+
+
+CODEC_ARRAY_LIMIT = 64
+"""protocol.codec reads msgpack arrays of at most this many entries (its unpacker limit)."""
+
+
+def _switch_reply(value: bytes) -> SwitchBoundsReply:
+    """``decode(value, SwitchBoundsReply)``: every reply the node may send decodes at a peer (the
+    steps + 1 rows of MAX_SWITCH_STEPS fit the codec's CODEC_ARRAY_LIMIT entries per array)."""
+    return decode(value, SwitchBoundsReply)
+
+
 _OWN = object()
 
 
@@ -461,8 +505,9 @@ def _genuine(key: str, st1: PlantState) -> bool:
     return tag_ok(state_tag(key, st1.loop_id, st1.seq, st1.k, st1.t, st1.x_p, st1.u_held), st1.auth)
 
 
-REQUEST_TYPE = {KEYS.error_sets: ErrorSetRequest, KEYS.contract: ContractAcceptance, KEYS.contract_current: ContractQuery,
-                KEYS.bench_reset: LoopStart, KEYS.bench_report: LoopStart}
+REQUEST_TYPE = {KEYS.error_sets: ErrorSetRequest, KEYS.switch_bounds: SwitchBoundsRequest,
+                KEYS.contract: ContractAcceptance, KEYS.contract_current: ContractQuery, KEYS.bench_reset: LoopStart,
+                KEYS.bench_report: LoopStart}
 
 
 # ------------------------------------------------------------------------------ the model
@@ -643,8 +688,9 @@ class NodeOracle:
             return f"err {value.code}"
         if kind == "err":
             _check_error(value, where)
-        handler = {KEYS.error_sets: self._error_sets, KEYS.contract: self._contract,
-                   KEYS.contract_current: self._current, KEYS.bench_reset: self._reset, KEYS.bench_report: self._report}
+        handler = {KEYS.error_sets: self._error_sets, KEYS.switch_bounds: self._switch_bounds,
+                   KEYS.contract: self._contract, KEYS.contract_current: self._current, KEYS.bench_reset: self._reset,
+                   KEYS.bench_report: self._report}
         return handler[key](msg, kind, value, where)
 
     def _error_sets(self, msg: ErrorSetRequest, kind, value, where) -> str:
@@ -668,6 +714,45 @@ class NodeOracle:
         assert self.tags.setdefault(terms, tag) == tag, f"another issuer tag for the same sets: {where}"
         assert self.terms_of.setdefault(tag, terms) == terms, f"one issuer tag for other sets: {where}"
         return "error sets ok"
+
+    def _switch_bounds(self, msg: SwitchBoundsRequest, kind, value, where) -> str:
+        """A decoded request: the local ``switch_bounds`` exactly (this node has no disclosure
+        control), else one refusal with the request's id. m inputs (BAD_DIMENSIONS) are checked on
+        Zenoh's thread; a channel that check_request or the gains refuse (overflow, actuator too slow
+        for ts) is BAD_VALUE, non-finite bounds INFEASIBLE, a reply over the limit TOO_LARGE. One
+        query at a time: never BUSY. (No menu here: no off-menu refusal.)"""
+        code, ref = None, None
+        if len(msg.du_to) != MODEL.m:
+            code = ErrorCode.BAD_DIMENSIONS
+        else:
+            ref = _switch_reference(msg)
+            if isinstance(ref, ConfigError):
+                code = ErrorCode.BAD_VALUE
+            elif not all(np.all(np.isfinite(w)) for w in (ref.W_x, ref.W_u, ref.W_x_to, ref.W_u_to)):
+                code = ErrorCode.INFEASIBLE
+            else:
+                want = SwitchBoundsReply(request_id=msg.request_id, du_from=msg.du_from, du_to=msg.du_to, ts=msg.ts,
+                                         W_x=ref.W_x.tolist(), W_u=ref.W_u.tolist(), W_x_to=ref.W_x_to.tolist(),
+                                         W_u_to=ref.W_u_to.tolist())
+                if len(msgpack.packb(_dict(want), use_bin_type=True)) > MAX_PAYLOAD_BYTES:
+                    code = ErrorCode.TOO_LARGE   # steps + 1 rows of n_p over the payload limit (not reachable at 64 x 50)
+        if code is not None:
+            _refused(kind, value, code, where)
+            assert value.request_id == msg.request_id, \
+                f"request_id {value.request_id!r} in the {code} refusal of {msg.request_id!r}: {where}"
+            return f"switch bounds refused {code}"
+        assert kind == "ok", f"{where}: {value}"
+        rep = _switch_reply(value)
+        assert rep.answers(msg), where
+        assert (rep.du_from, rep.du_to, len(rep.W_u)) == (msg.du_from, msg.du_to, msg.steps + 1), where
+        for name, got, w in (("W_x", rep.W_x, ref.W_x), ("W_u", rep.W_u, ref.W_u), ("W_x_to", rep.W_x_to, ref.W_x_to),
+                             ("W_u_to", rep.W_u_to, ref.W_u_to)):
+            np.testing.assert_allclose(np.array(got), w, rtol=1e-12, atol=0, err_msg=f"{name}: {where}")
+        # the target's own W is the error-set answer for du_to (the same gains, the same node)
+        es = _reference(ErrorSetRequest(request_id="x", du_max=msg.du_to, ts=msg.ts, A_p=msg.A_p, B_p=msg.B_p))
+        np.testing.assert_allclose(rep.W_x_to, es.W_x, rtol=1e-12, atol=0, err_msg=f"W_x_to vs error sets: {where}")
+        np.testing.assert_allclose(rep.W_u_to, es.W_u, rtol=1e-12, atol=0, err_msg=f"W_u_to vs error sets: {where}")
+        return "switch bounds ok"
 
     def _contract(self, msg: ContractAcceptance, kind, value, where) -> str:
         # genuine iff it repeats the four fields of a reply this node sent (any, ever) and that reply's
@@ -755,6 +840,7 @@ def valid_round(s, ora: NodeOracle) -> None:
     an untagged reset is FORBIDDEN; every other round leaves the oracle's loop running for the fuzz."""
     ora.other_reply(s)
     n = ora.rounds
+    ora.expect(s, KEYS.switch_bounds, _switch_request(f"oracle-sw-{n}"), "switch bounds ok")   # still served
     rep = ora.reply(s)
     cur = ora.current
     if cur is not None and cur.running():
@@ -851,6 +937,35 @@ def acceptance_rules(s, ora: NodeOracle) -> None:
     ora.free_bench(s)
 
 
+def _switch_cases() -> list[tuple[SwitchBoundsRequest, str]]:
+    """Switch-bounds requests that decode, with the outcome the model gives each: the fuzz templates."""
+    big = _big_request()
+    return [(_switch_request("sw-1"), "switch bounds ok"),
+            (_switch_request("sw-0", steps=0), "switch bounds ok"),                   # the switch instant only
+            (_switch_request("sw-400", steps=MAX_SWITCH_STEPS), "switch bounds ok"),  # the most rows
+            (_switch_request("sw-up", du_from=(DU / 3,), du_to=(DU,), steps=20, ts=0.1), "switch bounds ok"),
+            (_switch_request("sw-m2", du_from=(DU, DU), du_to=(DU / 3, DU / 3), B=[[0.0, 0.0], [1.0, 0.5]]),
+             "switch bounds refused BAD_DIMENSIONS"),                                  # m = 2 for a 1-input actuator
+            (_switch_request("sw-ovf", **OVERFLOWING), "switch bounds refused BAD_VALUE"),   # expm overflows
+            (_switch_request("sw-big", steps=MAX_SWITCH_STEPS, A=big.A_p, B=big.B_p),
+             "switch bounds ok")]             # the largest reply: 64 rows of 50, ~30 kB, under the payload limit
+
+
+def switch_rules(s, ora: NodeOracle) -> None:
+    """Every switch-bounds outcome once (the fuzz reaches them, not surely all in every run), each
+    followed by a valid request (the node keeps serving); the shape of the bounds on the two sides."""
+    for msg, label in _switch_cases():
+        value = ora.expect(s, KEYS.switch_bounds, msg, label)
+        if label == "switch bounds ok":
+            rep = _switch_reply(value)
+            W, to = np.array(rep.W_x), np.array(rep.W_x_to)
+            if msg.du_from[0] > msg.du_to[0]:   # to a smaller Delta U: the larger steps are remembered
+                assert np.all(W[0] >= to) and np.all(np.diff(W, axis=0) <= 0), rep
+            else:                               # to a larger one: within the target's W from the start
+                assert np.all(W <= to), rep
+        ora.expect(s, KEYS.switch_bounds, _switch_request(f"sw-after-{msg.request_id}"), "switch bounds ok")
+
+
 # ----------------------------------------------------------------------------- queryables
 
 def _query_templates(ora: NodeOracle) -> dict[str, list[dict]]:
@@ -877,6 +992,7 @@ def _query_templates(ora: NodeOracle) -> dict[str, list[dict]]:
     resets = starts("reset")
     return {
         KEYS.error_sets: [_dict(_request()), _dict(_request("r-2", du=DU / 3, ts=0.1)), _dict(_big_request())],
+        KEYS.switch_bounds: [_dict(m) for m, _ in _switch_cases()] + [_dict(_request())],   # + another key's kind
         KEYS.contract: accs,
         KEYS.bench_reset: resets,
         KEYS.bench_report: starts("report"),
@@ -913,10 +1029,10 @@ def _query_payloads(ora: NodeOracle, key: str):
 def test_fuzz_every_queryable(node, oracle):
     proc, s, _ = node
     ora = oracle
-    ctx = {"n": 0, "labels": {}, "slow": [], "distinct": set(), "latency": 0.0}
+    ctx = {"n": 0, "labels": {}, "switch": {}, "slow": [], "distinct": set(), "latency": 0.0}
     valid_round(s, ora)
-    weighted = [KEYS.error_sets] * 6 + [KEYS.contract] * 3 + [KEYS.bench_reset] * 2 + [KEYS.bench_report] * 2 + \
-               [KEYS.declaration, KEYS.contract_current, KEYS.ping]
+    weighted = [KEYS.error_sets] * 6 + [KEYS.switch_bounds] * 3 + [KEYS.contract] * 3 + [KEYS.bench_reset] * 2 + \
+               [KEYS.bench_report] * 2 + [KEYS.declaration, KEYS.ping] + [KEYS.contract_current] * 2
 
     @settings(FUZZ_STATEFUL, max_examples=N_QUERIES)
     @given(st.data())
@@ -927,6 +1043,8 @@ def test_fuzz_every_queryable(node, oracle):
         ctx["n"] += 1
         ctx["distinct"].add((key, payload))
         ctx["labels"][label] = ctx["labels"].get(label, 0) + 1
+        if key == KEYS.switch_bounds:
+            ctx["switch"][label] = ctx["switch"].get(label, 0) + 1
         ctx["latency"] = max(ctx["latency"], dt)
         if dt > 0.5:
             ctx["slow"].append((round(dt, 2), key.rsplit("/", 1)[-1], label, _show(payload)[:100]))
@@ -937,11 +1055,13 @@ def test_fuzz_every_queryable(node, oracle):
     valid_round(s, ora)
     session_rules(s, ora)
     acceptance_rules(s, ora)
+    switch_rules(s, ora)
     ora.free_bench(s)
     COUNTS["queryables"] = len(ctx["distinct"])
     print(f"\nqueryables: {ctx['n']} fuzz payloads ({len(ctx['distinct'])} distinct), {ora.rounds} valid error-set "
           f"requests of the oracle, max latency {ctx['latency']:.3f} s (valid requests: {ora.valid_latency:.3f} s); "
-          f"{len(ora.ever)} controller ids had a session; fuzz outcomes {dict(sorted(ctx['labels'].items()))}")
+          f"{len(ora.ever)} controller ids had a session; fuzz outcomes {dict(sorted(ctx['labels'].items()))}; "
+          f"on switch_bounds {dict(sorted(ctx['switch'].items()))}")
     for item in ctx["slow"]:
         print("  slow reply:", item)
     assert len(ctx["distinct"]) >= 1000
@@ -953,6 +1073,14 @@ def test_fuzz_every_queryable(node, oracle):
     for label in ("contract declined", "contract conflict", "reset conflict", "reset loop conflict",
                   "report unknown loop"):             # ... and these with the valid rounds and session_rules
         assert ora.labels.get(label, 0) > 0, f"never reached {label!r}: {ora.labels}"
+    # switch_bounds: answered and refused (by the decoder or the node) with at least two codes in the
+    # fuzz itself; every refusal of the node once with switch_rules
+    refusals = {label.rsplit(" ", 1)[-1] for label in ctx["switch"]
+                if label.startswith(("err ", "switch bounds refused"))}
+    assert ctx["switch"].get("switch bounds ok", 0) > 0, f"the fuzz never got switch bounds: {ctx['switch']}"
+    assert len(refusals) >= 2, f"switch_bounds refused with {refusals} only: {ctx['switch']}"
+    for code in ("BAD_DIMENSIONS", "BAD_VALUE"):
+        assert ora.labels.get(f"switch bounds refused {code}", 0) > 0, f"never refused {code}: {ora.labels}"
     assert proc.poll() is None
 
 
@@ -1529,3 +1657,49 @@ def test_regression_busy_refusal_of_any_request_id(node):
     kind, data, _ = ask(s, KEYS.error_sets, encode(_request("after-busy")))
     assert kind == "ok", data
     assert proc.poll() is None
+
+
+def test_switch_bounds_busy_through_the_fair_queue(node):
+    """switch_bounds goes through the error sets' fair queue: a burst of one requester (sent at once,
+    behind fresh 50-state error-set channels of another) gets exactly one reply per query, the
+    local switch_bounds or BUSY with its request id, never INTERNAL; the next request is served."""
+    proc, s, _ = node
+    n = 50
+    hogs = [encode(_request(f"swhog-{i}", A=(-np.diag(np.linspace(1.0, 8.0, n)) - 2e-3 * (i + 1) * np.eye(n)).tolist(),
+                            B=np.ones((n, 1)).tolist())) for i in range(4)]
+    burst = [_switch_request(f"swburst-{i}", steps=60, du_to=(DU / (2 + i),)) for i in range(12)]
+    pending = [(None, s.get(KEYS.error_sets, payload=h, timeout=FUZZ_TIMEOUT)) for h in hogs] + \
+        [(msg, s.get(KEYS.switch_bounds, payload=encode(msg), timeout=FUZZ_TIMEOUT)) for msg in burst]
+    outcomes: dict[str, int] = {}
+    for msg, handler in pending:
+        replies = list(handler)
+        assert len(replies) == 1, f"{len(replies)} replies to {msg}"
+        if msg is None:
+            continue
+        if replies[0].ok is not None:
+            rep = _switch_reply(replies[0].ok.payload.to_bytes())
+            assert rep.answers(msg), rep
+            np.testing.assert_allclose(rep.W_x, _switch_reference(msg).W_x, rtol=1e-12, atol=0)
+            outcomes["ok"] = outcomes.get("ok", 0) + 1
+            continue
+        err = decode(replies[0].err.payload.to_bytes(), ErrorReply)
+        _check_error(err, msg.request_id)
+        assert (err.code, err.request_id) == (ErrorCode.BUSY, msg.request_id), err
+        outcomes["BUSY"] = outcomes.get("BUSY", 0) + 1
+    print(f"\nswitch_bounds burst: {outcomes}")
+    assert outcomes.get("ok", 0) > 0 and outcomes.get("BUSY", 0) > 0, outcomes
+    kind, data, _ = ask(s, KEYS.switch_bounds, encode(_switch_request("after-swburst")))
+    assert kind == "ok", data
+    assert proc.poll() is None
+
+
+def test_regression_the_longest_switch_reply_decodes(node):
+    """Fixed: MAX_SWITCH_STEPS was 400, but every decoder reads arrays of at most 64 entries, so a
+    valid request with steps >= 64 got a reply of steps + 1 rows that no controller could decode
+    (BAD_ENCODING "exceeds max_array_len(64)"). Found by this file; MAX_SWITCH_STEPS is now 63."""
+    assert MAX_SWITCH_STEPS + 1 <= CODEC_ARRAY_LIMIT
+    _, s, _ = node
+    for steps in (0, CODEC_ARRAY_LIMIT // 2, MAX_SWITCH_STEPS):
+        kind, data, _ = ask(s, KEYS.switch_bounds, encode(_switch_request(f"long-{steps}", steps=steps)))
+        assert kind == "ok", data
+        assert len(decode(data, SwitchBoundsReply).W_x) == steps + 1

@@ -58,7 +58,8 @@ def error_types(exc_info) -> list[str]:
 
 
 def test_every_message_has_kind_and_version():
-    assert len(MESSAGE_TYPES) == 11
+    assert len(MESSAGE_TYPES) == 11 + 2 + 1      # + the switching pair, + composite_acceptance (composition)
+    assert "composite_acceptance" in MESSAGE_TYPES
     for kind, cls in MESSAGE_TYPES.items():
         assert cls.model_fields["kind"].default == kind
         assert cls.model_fields["schema_version"].default == PROTOCOL_VERSION

@@ -349,7 +349,8 @@ def test_access_control_config_allows_only_the_controller_on_every_actuator_key(
     # every key of protocol.keys.Keys, found by introspection, so that a new key is not forgotten
     names = [n for n, v in vars(Keys).items() if isinstance(v, property) and n not in ("all", "actuator")]
     assert {"declaration", "error_sets", "contract", "bench_reset", "bench_report", "ping"} <= set(names)
-    queryables = {"declaration", "error_sets", "contract", "contract_current", "bench_reset", "bench_report", "ping"}
+    queryables = {"declaration", "error_sets", "switch_bounds", "contract", "contract_current", "bench_reset",
+                  "bench_report", "ping"}
     for name in names:
         key = getattr(KEYS, name)
         if name in queryables:

@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from casestudy.reproduce import reproduce
+from casestudy.reproduce import reproduce, resolve_case
 from controller_node.case import load_case
 
 from helpers import ROOT
@@ -20,8 +20,8 @@ CASES = sorted(p.stem for p in (ROOT / "cases").glob("*.toml")
 def result(request, tmp_path_factory):
     name = request.param
     out = tmp_path_factory.mktemp(name)
-    doc = reproduce(out, ROOT / "cases" / f"{name}.toml", ROOT / "cases" / f"{name}_actuator.toml",
-                    substeps=10)
+    # a composite case (several suppliers) resolves to its suppliers' files: actuator None
+    doc = reproduce(out, *resolve_case(ROOT / "cases" / f"{name}.toml", None), substeps=10)
     return name, out, doc
 
 

@@ -1,0 +1,334 @@
+"""The bench of a composite plant: the true plant and every supplier's true actuator, one process.
+
+``actuator-node bench --bench-case CASE.toml --bench-actuator pump_a=A.toml --bench-actuator
+pump_b=B.toml --id tank_rig`` runs the physical world of a plant whose input channels are driven
+by several suppliers' actuators (``[composition]`` of the case file, :mod:`protocol.composition`).
+Each supplier runs its own ``actuator-node serve --actuator ITS.toml --id ITS_ID`` (declaration,
+error sets, contract; no bench). Why a bench of its own (docs/protocol.md, "Composition"): the
+world is one cascade, (4) with every actuator at once, and no supplier should host another
+supplier's hardware model.
+
+The true actuators act in parallel on separate channels, so together they are one actuator with
+block-diagonal dynamics (:func:`compose_actuators`): the existing bench (:class:`BenchLoop`, the
+loops, sessions, commands and real-time ticker of :class:`BenchQueryables`) runs it unchanged.
+
+**The session on the bench.** The bench checks every command against U_a and the agreed Delta U
+per channel. The controller opens its session with a :class:`CompositeAcceptance` carrying each
+supplier's reply as the supplier sent it. The bench accepts it only if, for every supplier of the
+case, the part covers exactly that supplier's channels, is for the case's T_s, and the supplier
+itself (its ``contract/current`` for this controller id) holds the contract whose id is the hash
+of that reply. A peer can therefore not make the bench enforce a Delta U that a supplier did not
+agree with this controller id.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import OrderedDict
+
+import numpy as np
+import zenoh
+
+from protocol import ContractAck, ErrorCode, ErrorReply, Keys, ProtocolError, content_hash, decode, encode
+from protocol.auth import new_session_key
+from protocol.composition import Composition, CompositeAcceptance
+from protocol.config import ConfigError
+from protocol.messages import DEFAULT_CONTROLLER_ID, ContractQuery
+from protocol.tap import tap
+
+from .bench import BenchCase
+from .bench_loop import Session
+from .bench_service import BenchQueryables
+from .model import ActuatorModel
+
+__all__ = ["compose_actuators", "CompositeBench", "bench_main"]
+
+log = logging.getLogger("actuator_node")
+
+SESSIONS_KEPT = 64
+EVENTS_PER_SECOND = 20
+
+
+def compose_actuators(composition: Composition, models: dict[str, ActuatorModel]) -> ActuatorModel:
+    """Every supplier's actuator as one: x_a = (x_a^1, ..., x_a^S), block-diagonal (A_a, B_a, C_a,
+    D_a) with supplier i's inputs and outputs on its channels, U_a and the dc gain stacked."""
+    m = composition.m
+    n = [models[s.id].n for s in composition.suppliers]
+    N = sum(n)
+    A, B, C, D = np.zeros((N, N)), np.zeros((N, m)), np.zeros((m, N)), np.zeros((m, m))
+    lo, hi, gain = np.zeros(m), np.zeros(m), np.ones(m)
+    any_gain = False
+    r = 0
+    for s, n_i in zip(composition.suppliers, n):
+        a = models[s.id]
+        if a.m != len(s.inputs):
+            raise ConfigError(f"--bench-actuator {s.id}: the actuator has {a.m} input(s), the case assigns "
+                              f"supplier {s.id!r} {len(s.inputs)}")
+        idx = list(s.inputs)
+        A[r:r + n_i, r:r + n_i] = a.A
+        B[r:r + n_i, idx] = a.B
+        C[np.ix_(idx, range(r, r + n_i))] = a.C
+        D[np.ix_(idx, idx)] = a.D
+        lo[idx], hi[idx] = a.u_min, a.u_max
+        if a.dc_gain is not None:
+            gain[idx] = a.dc_gain
+            any_gain = True
+        r += n_i
+    return ActuatorModel.from_matrices(A, B, C, D, lo, hi, where="composite actuator",
+                                       dc_gain=gain if any_gain else None)
+
+
+class CompositeBench(BenchQueryables):
+    """The bench node of a composite plant on ``session`` under ``keys`` (its own id): a liveliness
+    token, ``contract`` (:class:`CompositeAcceptance` in, :class:`ContractAck` out), ``bench/reset``,
+    ``bench/report``, the command subscriber and the state publisher. :meth:`close` undeclares."""
+
+    def __init__(self, session: "zenoh.Session", keys: Keys, composition: Composition, truth: ActuatorModel,
+                 bench: BenchCase, realtime: bool = False, substeps: int = 30, on_breach: str = "reject",
+                 verify_timeout: float = 5.0):
+        if on_breach not in ("reject", "clamp"):
+            raise ConfigError(f"--on-breach: expected reject or clamp, got {on_breach!r}")
+        self.session, self.keys, self.composition = session, keys, composition
+        # the bench's U_a and Delta U checks and its simulation use the composed true actuator
+        self.model = self.truth = truth
+        self.bench_case, self.realtime, self.substeps, self.on_breach = bench, realtime, substeps, on_breach
+        self.verify_timeout = verify_timeout
+        self._lock = threading.RLock()
+        self._sessions: OrderedDict[str, Session] = OrderedDict()
+        self._loops: OrderedDict = OrderedDict()
+        self._current = None
+        self.counters = {"requests": 0, "errors": 0, "commands": 0, "busy": 0, "forbidden": 0,
+                         "foreign_commands": 0, "conflicts": 0}
+        self._event_budget = (time.monotonic(), 0)
+        self._stop = threading.Event()
+        self._verifying = threading.Semaphore(2)   # acceptances checked at once (each asks the suppliers)
+        s, k = session, keys
+        self._state_pub = s.declare_publisher(k.plant_state, congestion_control=zenoh.CongestionControl.DROP,
+                                              express=True)
+        self._events = s.declare_publisher(k.events, congestion_control=zenoh.CongestionControl.DROP)
+        self._entities = [
+            s.declare_queryable(k.contract, self._on_contract_query),
+            s.declare_queryable(k.bench_reset, self._guard(self._on_reset)),
+            s.declare_queryable(k.bench_report, self._guard(self._on_report)),
+            s.declare_subscriber(k.command, self._on_command),
+            s.liveliness().declare_subscriber(k.any_controller_liveliness, self._on_controller_liveliness),
+        ]
+        if realtime:
+            self._ticker = threading.Thread(target=self._tick, name="bench-realtime", daemon=True)
+            self._ticker.start()
+        self._token = s.liveliness().declare_token(k.liveliness)
+
+    # plumbing (as in ActuatorService) -------------------------------------------------------
+    def _answer(self, query, handler, data: bytes) -> None:
+        self.counters["requests"] += 1
+        try:
+            reply = handler(data)
+            out = encode(reply, revalidate=False)
+            tap("actuator", "reply-out", query.key_expr, out)
+            query.reply(query.key_expr, out)
+        except ProtocolError as exc:
+            self._reply_err(query, exc.code, exc.message, exc.request_id)
+        except Exception as exc:
+            log.exception("internal error answering %s", query.key_expr)
+            self._reply_err(query, ErrorCode.INTERNAL, f"internal error ({type(exc).__name__})")
+
+    def _reply_err(self, query, code, message: str, request_id=None) -> None:
+        self.counters["errors"] += 1
+        try:
+            data = encode(ErrorReply(code=code, message=message[:1000], request_id=request_id))
+            tap("actuator", "reply-err-out", query.key_expr, data)
+            query.reply_err(data)
+        except Exception:
+            log.exception("could not send error reply")
+
+    @staticmethod
+    def _payload(query) -> bytes:
+        data = b"" if query.payload is None else query.payload.to_bytes()
+        tap("actuator", "query-in", query.key_expr, data)
+        return data
+
+    def _guard(self, handler):
+        from protocol import MAX_PAYLOAD_BYTES
+
+        def run(query):
+            with query:
+                if query.payload is not None and len(query.payload) > MAX_PAYLOAD_BYTES:
+                    self._reply_err(query, ErrorCode.TOO_LARGE, f"payload over {MAX_PAYLOAD_BYTES} bytes")
+                    return
+                self._answer(query, handler, self._payload(query))
+
+        return run
+
+    def _event(self, text: str, peer: bool = False) -> None:
+        if peer:
+            now = time.monotonic()
+            t0, n = self._event_budget
+            if now - t0 >= 1.0:
+                t0, n = now, 0
+            self._event_budget = (t0, n + 1)
+            if n >= EVENTS_PER_SECOND:
+                return
+        log.info(text)
+        try:
+            self._events.put(text.encode())
+        except Exception:
+            pass
+
+    # the composite contract -----------------------------------------------------------------
+    def _on_contract_query(self, query) -> None:
+        """Zenoh's thread: the check asks every supplier, so it runs on a thread of its own (at
+        most two at once; a third is answered BUSY)."""
+        if not self._verifying.acquire(blocking=False):
+            with query:
+                self.counters["busy"] += 1
+                self._reply_err(query, ErrorCode.BUSY, "the bench is checking other acceptances; retry")
+            return
+
+        def work():
+            try:
+                self._guard(self._on_contract)(query)
+            finally:
+                self._verifying.release()
+
+        threading.Thread(target=work, name="composite-acceptance", daemon=True).start()
+
+    def _held(self, supplier_id: str, owner: str) -> str | None:
+        """The id of the contract supplier ``supplier_id`` holds for controller ``owner`` (None if
+        it holds none or does not answer)."""
+        keys = Keys(self.keys.prefix, supplier_id)
+        payload = None if owner == DEFAULT_CONTROLLER_ID else encode(ContractQuery(controller_id=owner))
+        for reply in self.session.get(keys.contract_current, payload=payload, timeout=self.verify_timeout):
+            if reply.ok is None:
+                return None
+            try:
+                return decode(reply.ok.payload.to_bytes(), ContractAck).contract_id
+            except ProtocolError:
+                return None
+        return None
+
+    def _on_contract(self, payload: bytes) -> ContractAck:
+        acc = decode(payload, CompositeAcceptance)
+        owner, comp = acc.owner, self.composition
+        want = {s.id: s.inputs for s in comp.suppliers}
+        got = {p.supplier_id: tuple(p.inputs) for p in acc.parts}
+        if got != want:
+            raise ProtocolError(ErrorCode.BAD_VALUE, "the acceptance's suppliers and channels are "
+                                f"{sorted(got.items())}; this plant's are {sorted(want.items())}")
+        ts = self.bench_case.ts
+        if abs(acc.ts - ts) > 1e-12 * ts:
+            raise ProtocolError(ErrorCode.BAD_VALUE, f"ts {acc.ts:g} s: this bench samples at {ts:g} s")
+        m, n_p = comp.m, self.bench_case.plant.A.shape[0]
+        du, W_x, W_u = np.zeros(m), np.zeros(n_p), np.zeros(m)
+        for p in acc.parts:
+            rep = p.reply
+            if abs(rep.ts - ts) > 1e-12 * ts or len(rep.W_x) != n_p:
+                raise ProtocolError(ErrorCode.BAD_VALUE, f"supplier {p.supplier_id}: its reply is not for this "
+                                    f"plant's T_s = {ts:g} s and {n_p} states")
+            held = self._held(p.supplier_id, owner)
+            if held != content_hash(rep):
+                self.counters["forbidden"] += 1
+                self._event(f"refused a composite acceptance for {owner}: supplier {p.supplier_id} does not hold "
+                            "that contract", peer=True)
+                raise ProtocolError(ErrorCode.FORBIDDEN, f"supplier {p.supplier_id!r} holds "
+                                    f"{'no contract' if held is None else 'another contract'} for controller "
+                                    f"{owner!r}; accept its reply with the supplier first")
+            idx = list(p.inputs)
+            du[idx], W_u[idx] = rep.du_max, rep.W_u
+            W_x += np.array(rep.W_x)
+        cid = content_hash(acc)
+        terms = {"du_max": du.tolist(), "ts": ts, "W_x": W_x.tolist(), "W_u": W_u.tolist()}
+        with self._lock:
+            old = self._sessions.get(owner)
+            if old is not None and self._running(old.loop):
+                self.counters["conflicts"] += 1
+                raise ProtocolError(ErrorCode.CONFLICT, f"controller {owner!r} has loop {old.loop.loop_id!r} running "
+                                    "on the bench; its contract cannot change until the loop's report is asked for")
+            sess = Session(owner, terms, cid, new_session_key())
+            if old is not None and old.loop is not None:
+                old.loop.ended = True
+            self._sessions[owner] = sess
+            self._sessions.move_to_end(owner)
+            for c in list(self._sessions):
+                if len(self._sessions) <= SESSIONS_KEPT:
+                    break
+                if not self._running(self._sessions[c].loop):
+                    del self._sessions[c]
+        self._event(f"composite contract {cid[:12]} with {owner}: du_max {terms['du_max']} "
+                    f"({', '.join(p.supplier_id for p in acc.parts)})")
+        return ContractAck(contract_id=cid, accepted=True, message="composite contract agreed", session_key=sess.key)
+
+    def close(self) -> None:
+        self._stop.set()
+        for e in [self._token, *self._entities, self._state_pub, self._events]:
+            try:
+                e.undeclare()
+            except Exception:
+                pass
+
+
+def parse_bench_actuators(values, composition: Composition) -> dict[str, str]:
+    """``--bench-actuator ID=FILE`` (repeatable): one true actuator file per supplier of the case."""
+    out: dict[str, str] = {}
+    ids = [s.id for s in composition.suppliers]
+    for v in values or []:
+        sid, sep, path = v.partition("=")
+        if not sep or not sid or not path:
+            raise ConfigError(f"--bench-actuator: expected SUPPLIER_ID=FILE.toml, got {v!r}")
+        if sid not in ids:
+            raise ConfigError(f"--bench-actuator: {sid!r} is not a supplier of the case; suppliers: {', '.join(ids)}")
+        if sid in out:
+            raise ConfigError(f"--bench-actuator: supplier {sid!r} given twice")
+        out[sid] = path
+    missing = [s for s in ids if s not in out]
+    if missing:
+        raise ConfigError(f"--bench-actuator: no true actuator for supplier {missing[0]!r} "
+                          f"(give --bench-actuator {missing[0]}=FILE.toml for each of {', '.join(ids)})")
+    return out
+
+
+def bench_main(args) -> int:
+    """``actuator-node bench``: run the composite plant's bench until SIGINT/SIGTERM."""
+    import signal
+
+    from protocol.casefile import read_case_file
+    from protocol.session import make_config, open_session
+
+    from .bench import load_bench_case
+    from .model import load_actuator
+
+    cf = read_case_file(args.bench_case)
+    if cf.composition is None:
+        raise ConfigError(f"{args.bench_case}: no [composition] table; the bench of a plant with one actuator "
+                          "is 'actuator-node serve --bench-case'")
+    files = parse_bench_actuators(args.bench_actuator, cf.composition)
+    truth = compose_actuators(cf.composition, {sid: load_actuator(f) for sid, f in files.items()})
+    case = load_bench_case(args.bench_case)
+    bench_id = args.id if args.id is not None else cf.composition.bench
+    if bench_id is None:
+        raise ConfigError("--id: give the bench's id (or composition.bench in the case file)")
+    try:
+        keys = Keys(args.prefix, bench_id)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    if bench_id in files:
+        raise ConfigError(f"--id: {bench_id!r} is a supplier's id; the bench needs its own")
+    cfg = make_config(args.zenoh_config, args.listen, args.connect)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    session = open_session(cfg)
+    try:
+        svc = CompositeBench(session, keys, cf.composition, truth, case, realtime=args.realtime,
+                             substeps=args.substeps, on_breach=args.on_breach)
+        log.info("bench %s of %s serving (%s)", bench_id, ", ".join(files), "real time" if args.realtime else "lockstep")
+        print(f"actuator-node: bench serving {keys.actuator} ", flush=True)
+        while not stop.wait(0.5):
+            pass
+        svc.close()
+        log.info("stopped: %s", svc.counters)
+    finally:
+        session.close()
+    return 0
+
