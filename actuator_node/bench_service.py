@@ -36,6 +36,20 @@ class BenchQueryables:
     """The bench's queryables and subscribers (a mixin: the service provides ``_lock``,
     ``_sessions``, ``_loops``, ``_current``, ``counters``, ``_event``, ``_state_pub`` and the case)."""
 
+    def _declare_bench(self, s, k, realtime: bool) -> list:
+        """The bench's entities on session ``s`` (keys ``k``): reset and report queryables, the
+        command subscriber, the watch on controllers' tokens; and the real-time ticker."""
+        entities = [
+            s.declare_queryable(k.bench_reset, self._guard(self._on_reset)),
+            s.declare_queryable(k.bench_report, self._guard(self._on_report)),
+            s.declare_subscriber(k.command, self._on_command),
+            s.liveliness().declare_subscriber(k.any_controller_liveliness, self._on_controller_liveliness),
+        ]
+        if realtime:
+            self._ticker = threading.Thread(target=self._tick, name="bench-realtime", daemon=True)
+            self._ticker.start()
+        return entities
+
     def _running(self, loop: BenchLoop | None) -> bool:
         """A loop blocks the bench (and its owner's contract) until its report is asked for, its
         controller is lost, or its owner has not commanded it for LOOP_IDLE_SECONDS."""

@@ -31,24 +31,23 @@ from collections import OrderedDict
 import numpy as np
 import zenoh
 
-from protocol import ContractAck, ErrorCode, ErrorReply, Keys, ProtocolError, content_hash, decode, encode
+from protocol import ContractAck, ErrorCode, Keys, ProtocolError, content_hash, decode, encode
 from protocol.auth import new_session_key
 from protocol.composition import Composition, CompositeAcceptance
 from protocol.config import ConfigError
 from protocol.messages import DEFAULT_CONTROLLER_ID, ContractQuery
-from protocol.tap import tap
 
 from .bench import BenchCase
 from .bench_loop import Session
 from .bench_service import BenchQueryables
 from .model import ActuatorModel
+from .plumbing import QueryPlumbing, serve_until_stopped
 
 __all__ = ["compose_actuators", "CompositeBench", "bench_main"]
 
 log = logging.getLogger("actuator_node")
 
 SESSIONS_KEPT = 64
-EVENTS_PER_SECOND = 20
 
 
 def compose_actuators(composition: Composition, models: dict[str, ActuatorModel]) -> ActuatorModel:
@@ -80,7 +79,7 @@ def compose_actuators(composition: Composition, models: dict[str, ActuatorModel]
                                        dc_gain=gain if any_gain else None)
 
 
-class CompositeBench(BenchQueryables):
+class CompositeBench(QueryPlumbing, BenchQueryables):
     """The bench node of a composite plant on ``session`` under ``keys`` (its own id): a liveliness
     token, ``contract`` (:class:`CompositeAcceptance` in, :class:`ContractAck` out), ``bench/reset``,
     ``bench/report``, the command subscriber and the state publisher. :meth:`close` undeclares."""
@@ -108,75 +107,11 @@ class CompositeBench(BenchQueryables):
         self._state_pub = s.declare_publisher(k.plant_state, congestion_control=zenoh.CongestionControl.DROP,
                                               express=True)
         self._events = s.declare_publisher(k.events, congestion_control=zenoh.CongestionControl.DROP)
-        self._entities = [
-            s.declare_queryable(k.contract, self._on_contract_query),
-            s.declare_queryable(k.bench_reset, self._guard(self._on_reset)),
-            s.declare_queryable(k.bench_report, self._guard(self._on_report)),
-            s.declare_subscriber(k.command, self._on_command),
-            s.liveliness().declare_subscriber(k.any_controller_liveliness, self._on_controller_liveliness),
-        ]
-        if realtime:
-            self._ticker = threading.Thread(target=self._tick, name="bench-realtime", daemon=True)
-            self._ticker.start()
+        self._entities = [s.declare_queryable(k.contract, self._on_contract_query)] + \
+            self._declare_bench(s, k, realtime)
         self._token = s.liveliness().declare_token(k.liveliness)
 
-    # plumbing (as in ActuatorService) -------------------------------------------------------
-    def _answer(self, query, handler, data: bytes) -> None:
-        self.counters["requests"] += 1
-        try:
-            reply = handler(data)
-            out = encode(reply, revalidate=False)
-            tap("actuator", "reply-out", query.key_expr, out)
-            query.reply(query.key_expr, out)
-        except ProtocolError as exc:
-            self._reply_err(query, exc.code, exc.message, exc.request_id)
-        except Exception as exc:
-            log.exception("internal error answering %s", query.key_expr)
-            self._reply_err(query, ErrorCode.INTERNAL, f"internal error ({type(exc).__name__})")
-
-    def _reply_err(self, query, code, message: str, request_id=None) -> None:
-        self.counters["errors"] += 1
-        try:
-            data = encode(ErrorReply(code=code, message=message[:1000], request_id=request_id))
-            tap("actuator", "reply-err-out", query.key_expr, data)
-            query.reply_err(data)
-        except Exception:
-            log.exception("could not send error reply")
-
-    @staticmethod
-    def _payload(query) -> bytes:
-        data = b"" if query.payload is None else query.payload.to_bytes()
-        tap("actuator", "query-in", query.key_expr, data)
-        return data
-
-    def _guard(self, handler):
-        from protocol import MAX_PAYLOAD_BYTES
-
-        def run(query):
-            with query:
-                if query.payload is not None and len(query.payload) > MAX_PAYLOAD_BYTES:
-                    self._reply_err(query, ErrorCode.TOO_LARGE, f"payload over {MAX_PAYLOAD_BYTES} bytes")
-                    return
-                self._answer(query, handler, self._payload(query))
-
-        return run
-
-    def _event(self, text: str, peer: bool = False) -> None:
-        if peer:
-            now = time.monotonic()
-            t0, n = self._event_budget
-            if now - t0 >= 1.0:
-                t0, n = now, 0
-            self._event_budget = (t0, n + 1)
-            if n >= EVENTS_PER_SECOND:
-                return
-        log.info(text)
-        try:
-            self._events.put(text.encode())
-        except Exception:
-            pass
-
-    # the composite contract -----------------------------------------------------------------
+    # the composite contract (the plumbing, _answer, _guard, _reply_err, _event: QueryPlumbing) ----
     def _on_contract_query(self, query) -> None:
         """Zenoh's thread: the check asks every supplier, so it runs on a thread of its own (at
         most two at once; a third is answered BUSY)."""
@@ -290,10 +225,8 @@ def parse_bench_actuators(values, composition: Composition) -> dict[str, str]:
 
 def bench_main(args) -> int:
     """``actuator-node bench``: run the composite plant's bench until SIGINT/SIGTERM."""
-    import signal
-
     from protocol.casefile import read_case_file
-    from protocol.session import make_config, open_session
+    from protocol.session import make_config
 
     from .bench import load_bench_case
     from .model import load_actuator
@@ -315,20 +248,11 @@ def bench_main(args) -> int:
     if bench_id in files:
         raise ConfigError(f"--id: {bench_id!r} is a supplier's id; the bench needs its own")
     cfg = make_config(args.zenoh_config, args.listen, args.connect)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    session = open_session(cfg)
-    try:
+
+    def start(session):
         svc = CompositeBench(session, keys, cf.composition, truth, case, realtime=args.realtime,
                              substeps=args.substeps, on_breach=args.on_breach)
         log.info("bench %s of %s serving (%s)", bench_id, ", ".join(files), "real time" if args.realtime else "lockstep")
-        print(f"actuator-node: bench serving {keys.actuator} ", flush=True)
-        while not stop.wait(0.5):
-            pass
-        svc.close()
-        log.info("stopped: %s", svc.counters)
-    finally:
-        session.close()
-    return 0
+        return svc
 
+    return serve_until_stopped(cfg, start, f"actuator-node: bench serving {keys.actuator} ")

@@ -16,7 +16,7 @@ import numpy as np
 from protocol.config import ConfigError
 
 from .disclosure import Disclosure
-from .error_sets import ErrorSets, error_sets
+from .error_sets import ErrorSets, error_sets  # noqa: F401 (ErrorSets: the return type, in docs)
 from .model import ActuatorModel
 from .switching import SwitchBounds, switch_bounds
 

@@ -51,8 +51,8 @@ import numpy as np
 import zenoh
 
 from protocol import (
-    MAX_PAYLOAD_BYTES, ActuatorDeclaration, ContractAck, ContractAcceptance, ErrorCode, ErrorReply, ErrorSetReply,
-    ErrorSetRequest, Keys, ProtocolError, decode, encode,
+    ActuatorDeclaration, ContractAck, ContractAcceptance, ErrorCode, ErrorSetReply, ErrorSetRequest, Keys,
+    ProtocolError, decode, encode,
 )
 from protocol.auth import issuer_tag, new_session_key, tag_ok
 from protocol.config import ConfigError
@@ -60,7 +60,6 @@ from protocol.contract_store import (
     CONTRACT_FILE, ContractMismatch, clean_temp, contract_file, fingerprint, load_contract, save_contract,
 )
 from protocol.messages import DEFAULT_CONTROLLER_ID, ContractQuery, Offer, SwitchBoundsReply, SwitchBoundsRequest
-from protocol.tap import tap
 
 from .bench import BenchCase
 from .bench_loop import BenchLoop, Session
@@ -69,6 +68,7 @@ from .disclosure import Disclosure
 from .error_sets import MAX_HORIZON, ROUNDOFF_INFLATION, TAIL_ABS_TOL, TAIL_REL_TOL, check_request, error_gains
 from .intersample import intersample_bounds, intersample_gains
 from .model import ActuatorModel
+from .plumbing import QueryPlumbing, payload_of as _payload, reply_with as _reply, serve_until_stopped
 from .stores import ByteLRU, FairQueue, client_of, list_bytes
 from .switching import switch_bounds
 
@@ -81,18 +81,6 @@ QUEUE_PER_CLIENT = 4           # error-set requests waiting, per requester
 QUEUE_ITEMS = 64               # ... and in total
 QUEUE_BYTES = 4 << 20          # ... in bytes (payloads)
 SESSIONS_KEPT = 64             # contract sessions held (an idle one goes first)
-EVENTS_PER_SECOND = 20         # events about refused peers, at most (the rest are counted only)
-
-
-def _payload(q) -> bytes:
-    data = b"" if q.payload is None else q.payload.to_bytes()
-    tap("actuator", "query-in", q.key_expr, data)
-    return data
-
-
-def _reply(query, data: bytes) -> None:
-    tap("actuator", "reply-out", query.key_expr, data)
-    query.reply(query.key_expr, data)
 
 
 def _channel_key(req: ErrorSetRequest) -> bytes:
@@ -103,7 +91,7 @@ def _channel_key(req: ErrorSetRequest) -> bytes:
     return h.digest()
 
 
-class ActuatorService(BenchQueryables):
+class ActuatorService(QueryPlumbing, BenchQueryables):
     """Declare the Zenoh entities of the actuator node on ``session``; :meth:`close` undeclares."""
 
     def __init__(self, session: "zenoh.Session", keys: Keys, model: ActuatorModel,
@@ -160,79 +148,9 @@ class ActuatorService(BenchQueryables):
             s.declare_queryable(k.ping, self._on_ping),
         ]
         if bench is not None:
-            self._entities += [
-                s.declare_queryable(k.bench_reset, self._guard(self._on_reset)),
-                s.declare_queryable(k.bench_report, self._guard(self._on_report)),
-                s.declare_subscriber(k.command, self._on_command),
-                s.liveliness().declare_subscriber(k.any_controller_liveliness, self._on_controller_liveliness),
-            ]
-            if realtime:
-                self._ticker = threading.Thread(target=self._tick, name="bench-realtime", daemon=True)
-                self._ticker.start()
+            self._entities += self._declare_bench(s, k, realtime)
         # last: the token says "ready"
         self._token = s.liveliness().declare_token(k.liveliness)
-
-    # plumbing ---------------------------------------------------------------------------------
-    def _answer(self, query, handler, data: bytes) -> None:
-        """Exactly one answer to ``query``; nothing escapes (the caller finalises the query)."""
-        self.counters["requests"] += 1
-        try:
-            reply = handler(data)
-            _reply(query, encode(reply, revalidate=False))   # just built, hence validated
-        except ProtocolError as exc:
-            self._reply_err(query, exc.code, exc.message, exc.request_id)
-        except ConfigError as exc:
-            msg = str(exc)
-            code = ErrorCode.BAD_DIMENSIONS if ("shape" in msg or "expected" in msg) else ErrorCode.BAD_VALUE
-            self._reply_err(query, code, msg)
-        except Exception as exc:  # never crash, never leak internals
-            log.exception("internal error answering %s", query.key_expr)
-            self._reply_err(query, ErrorCode.INTERNAL, f"internal error ({type(exc).__name__})")
-
-    def _too_large(self, query) -> bool:
-        """Refuse a payload over MAX_PAYLOAD_BYTES before it is copied (True if refused; the
-        caller finalises the query). Zenoh itself drops anything over MAX_MESSAGE_BYTES."""
-        size = 0 if query.payload is None else len(query.payload)
-        if size <= MAX_PAYLOAD_BYTES:
-            return False
-        self._reply_err(query, ErrorCode.TOO_LARGE, f"payload is {size} bytes, limit is {MAX_PAYLOAD_BYTES}")
-        return True
-
-    def _guard(self, handler):
-        def run(query):
-            with query:
-                if not self._too_large(query):
-                    self._answer(query, handler, _payload(query))
-
-        return run
-
-    def _reply_err(self, query, code: ErrorCode, message: str, request_id: str | None = None) -> None:
-        self.counters["errors"] += 1
-        log.debug("refused %s: %s %s", query.key_expr, code, message)
-        try:
-            data = encode(ErrorReply(code=code, message=message[:1000], request_id=request_id))
-            tap("actuator", "reply-err-out", query.key_expr, data)
-            query.reply_err(data)
-        except Exception:  # the reply itself must never take the node down
-            log.exception("could not send error reply")
-
-    def _event(self, text: str, peer: bool = False) -> None:
-        """Publish an event (never blocks: DROP). Events about refused peers are rate limited, so a
-        flood of bad messages cannot become a flood of events."""
-        if peer:
-            now = time.monotonic()
-            t0, n = self._event_budget
-            if now - t0 >= 1.0:
-                t0, n = now, 0
-            self._event_budget = (t0, n + 1)
-            if n >= EVENTS_PER_SECOND:
-                return
-        log.info(text)
-        try:
-            tap("actuator", "put", self.keys.events, text.encode())
-            self._events.put(text.encode())
-        except Exception:
-            pass
 
     def _on_ping(self, query) -> None:
         with query:
@@ -518,9 +436,7 @@ class ActuatorService(BenchQueryables):
 
 def serve_main(args) -> int:
     """``actuator-node serve``: run until SIGINT/SIGTERM."""
-    import signal
-
-    from protocol.session import make_config, open_session
+    from protocol.session import make_config
 
     from .bench import load_bench_case
     from .disclosure import load_menu
@@ -540,23 +456,13 @@ def serve_main(args) -> int:
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     cfg = make_config(args.zenoh_config, args.listen, args.connect)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    session = open_session(cfg)
-    try:
+
+    def start(session):
         svc = ActuatorService(session, keys, model, case, realtime=args.realtime, substeps=args.substeps,
                               state_dir=args.state_dir, on_breach=args.on_breach, bench_actuator=truth,
                               disclosure=disclosure)
         log.info("actuator %s serving under %s (bench: %s)", keys.actuator_id, keys.actuator,
                  "off" if case is None else ("real time" if args.realtime else "lockstep"))
-        print(f"actuator-node: serving {keys.actuator} ", flush=True)
-        # a timed wait: after SIGSTOP/SIGCONT a signal may land on a Zenoh thread, and an untimed
-        # wait in the main thread would then never see it (found by tests/test_faults.py)
-        while not stop.wait(0.5):
-            pass
-        svc.close()
-        log.info("stopped: %s", svc.counters)
-    finally:
-        session.close()
-    return 0
+        return svc
+
+    return serve_until_stopped(cfg, start, f"actuator-node: serving {keys.actuator} ")

@@ -11,14 +11,14 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import threading
 from pathlib import Path
 
+from casestudy.demo import start_node
 from protocol.casefile import read_case_file
 from protocol.composition import Composition
 from protocol.config import ConfigError
 
-__all__ = ["composition_of", "supplier_files", "local_parts", "start_node", "start_composite"]
+__all__ = ["composition_of", "supplier_files", "local_parts", "start_composite"]
 
 
 def composition_of(case_path) -> Composition | None:
@@ -60,24 +60,6 @@ def local_parts(case_path, files: dict | None = None):
     return truth, port
 
 
-def start_node(cmd: list[str], env: dict, timeout: float = 30.0) -> subprocess.Popen:
-    """Start a node process; returns it once it prints its "serving" line."""
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
-    ready = threading.Event()
-
-    def pump():
-        for line in proc.stdout:
-            if "serving" in line:
-                ready.set()
-
-    threading.Thread(target=pump, daemon=True).start()
-    if not ready.wait(timeout):
-        proc.kill()
-        err = proc.stderr.read() if proc.stderr else ""
-        raise RuntimeError(f"{' '.join(cmd[2:4])} did not start within {timeout:g} s: {err.strip()[-500:]}")
-    return proc
-
-
 def start_composite(case_path, env: dict, ports: dict[str, int], bench_port: int, extra=(),
                     bench_extra=()) -> tuple[list[subprocess.Popen], list[str]]:
     """One ``actuator-node serve`` per supplier (on ``ports[id]``) and the ``actuator-node bench``
@@ -91,7 +73,8 @@ def start_composite(case_path, env: dict, ports: dict[str, int], bench_port: int
         for s in comp.suppliers:
             ep = f"tcp/127.0.0.1:{ports[s.id]}"
             procs.append(start_node([sys.executable, "-m", "actuator_node", "serve", "--actuator", str(files[s.id]),
-                                     "--id", s.id, "--listen", ep, "--log-level", "WARNING", *extra], env))
+                                     "--id", s.id, "--listen", ep, "--log-level", "WARNING", *extra], env,
+                                    name=f"actuator-node serve --id {s.id}"))
             eps.append(ep)
         bench = [sys.executable, "-m", "actuator_node", "bench", "--bench-case", str(case_path),
                  "--listen", f"tcp/127.0.0.1:{bench_port}", "--log-level", "WARNING", *bench_extra]
@@ -99,7 +82,7 @@ def start_composite(case_path, env: dict, ports: dict[str, int], bench_port: int
             bench += ["--bench-actuator", f"{s.id}={files[s.id]}"]
         for ep in eps:
             bench += ["--connect", ep]
-        procs.append(start_node(bench, env))
+        procs.append(start_node(bench, env, name="actuator-node bench"))
     except Exception:
         for p in procs:
             p.kill()

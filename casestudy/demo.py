@@ -36,17 +36,13 @@ def _env() -> dict:
     return env
 
 
-def start_actuator(port: int, actuator: Path, case: Path, extra=(), env=None, timeout: float = 30.0):
-    """Start ``actuator-node serve`` on tcp/127.0.0.1:port; returns the process once it serves."""
-    cmd = [sys.executable, "-m", "actuator_node", "serve", "--actuator", str(actuator), "--bench-case", str(case),
-           "--listen", f"tcp/127.0.0.1:{port}", "--log-level", "WARNING", *extra]
+def start_node(cmd: list[str], env=None, timeout: float = 30.0, name: str = "actuator-node") -> subprocess.Popen:
+    """Start a node process; returns it once it prints its "serving" line."""
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env or _env())
     ready = threading.Event()
-    lines: list[str] = []
 
     def pump():
         for line in proc.stdout:
-            lines.append(line)
             if "serving" in line:
                 ready.set()
 
@@ -54,8 +50,15 @@ def start_actuator(port: int, actuator: Path, case: Path, extra=(), env=None, ti
     if not ready.wait(timeout):
         proc.kill()
         err = proc.stderr.read() if proc.stderr else ""
-        raise RuntimeError(f"actuator-node did not start within {timeout:g} s: {err.strip()[-500:]}")
+        raise RuntimeError(f"{name} did not start within {timeout:g} s: {err.strip()[-500:]}")
     return proc
+
+
+def start_actuator(port: int, actuator: Path, case: Path, extra=(), env=None, timeout: float = 30.0):
+    """Start ``actuator-node serve`` on tcp/127.0.0.1:port; returns the process once it serves."""
+    cmd = [sys.executable, "-m", "actuator_node", "serve", "--actuator", str(actuator), "--bench-case", str(case),
+           "--listen", f"tcp/127.0.0.1:{port}", "--log-level", "WARNING", *extra]
+    return start_node(cmd, env, timeout)
 
 
 def stop(proc: subprocess.Popen, timeout: float = 10.0) -> int:

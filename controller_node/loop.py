@@ -73,12 +73,10 @@ class ControlLoop:
         self._plan: np.ndarray | None = None
         self._last_request: tuple | None = None
 
-    def step(self, k: int, x_p, v_measured=None) -> np.ndarray:
-        """One period: returns the command u(k) for the measured x_p(k).
-
-        ``v_measured`` is the command the bench really held over the last period (it differs
-        from ours only if ours was lost, late or rejected); the state x = (x_p, v) uses it.
-        """
+    def measure(self, x_p, v_measured) -> np.ndarray:
+        """The measured x_p(k) as a checked array; ``v_measured`` (the command the bench held, if
+        it says) replaces v, and a difference from ours counts as a command not applied. Shared by
+        :class:`controller_node.switch_loop.SwitchingLoop`, which has the same counters."""
         x_p = np.asarray(x_p, float).ravel()
         if v_measured is not None:
             v_measured = np.asarray(v_measured, float).reshape(self.model.m)
@@ -87,6 +85,15 @@ class ControlLoop:
             self.v = v_measured
         if x_p.shape != (self.model.sampled.plant.n,) or not np.all(np.isfinite(x_p)):
             raise ValueError(f"plant state must be {self.model.sampled.plant.n} finite numbers")
+        return x_p
+
+    def step(self, k: int, x_p, v_measured=None) -> np.ndarray:
+        """One period: returns the command u(k) for the measured x_p(k).
+
+        ``v_measured`` is the command the bench really held over the last period (it differs
+        from ours only if ours was lost, late or rejected); the state x = (x_p, v) uses it.
+        """
+        x_p = self.measure(x_p, v_measured)
         t = k * self.ts
         r = np.atleast_1d(np.asarray(self.reference(t), float))
         tgt = self.target(r)

@@ -40,9 +40,9 @@ from .case import CaseConfig
 from .constraints import constraint_set
 from .design import Design, build_controller, negotiate_design, rci_for
 from .invariance import _lift
-from .loop import StepRecord
+from .loop import ControlLoop, StepRecord
 from .negotiation import NegotiationError
-from .polytope import Box, Polytope
+from .polytope import Box
 from .switching import transition_sets
 
 log = logging.getLogger("controller_node.switching")
@@ -245,14 +245,7 @@ class SwitchingLoop:
 
     def step(self, k: int, x_p, v_measured=None) -> np.ndarray:
         """One period: the command u(k) for the measured x_p(k) (see the module docstring)."""
-        x_p = np.asarray(x_p, float).ravel()
-        if v_measured is not None:
-            v_measured = np.asarray(v_measured, float).reshape(self.model.m)
-            if not np.allclose(v_measured, self.v, rtol=0, atol=1e-12):
-                self.commands_not_applied += 1
-            self.v = v_measured
-        if x_p.shape != (self.model.sampled.plant.n,) or not np.all(np.isfinite(x_p)):
-            raise ValueError(f"plant state must be {self.model.sampled.plant.n} finite numbers")
+        x_p = ControlLoop.measure(self, x_p, v_measured)
         x = np.concatenate([x_p, self.v])
         r = np.atleast_1d(np.asarray(self.design.slow.loop.reference(k * self.ts), float))
         if tuple(r.tolist()) != self._last_request:
