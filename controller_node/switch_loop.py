@@ -21,8 +21,9 @@ Safety of the switches (proofs in docs/math.md and :mod:`controller_node.switchi
   projected onto the admissible steps of T_s (a small QP), which exist by the definition of T_s.
 
 The supervisor (:class:`SwitchingLoop`) runs F while F can reach the request as well as S can;
-when only S gets closer, it waits until F has settled (the state stopped moving) and the state is
-in T_0, then switches; from S it switches back as soon as F reaches the request as well and
+when only S gets closer, it waits until F has done what it can (the state stopped moving, or the
+referenced signals came within 5 % of the way to F's nearest equilibrium) and the state is in T_0,
+then switches; from S it switches back as soon as F reaches the request as well and
 x in C_F.
 """
 
@@ -58,6 +59,8 @@ MAX_DWELL = 60
 #: F began to act on the current request
 SETTLE_TOL = 5e-3
 SETTLE_STEPS = 2
+#: ... or when the referenced signals are within this fraction of the way to F's nearest equilibrium
+NEAR_BAND = 0.05
 
 
 @dataclass(frozen=True, eq=False)
@@ -205,6 +208,10 @@ class SwitchingLoop:
     switches: list = field(default_factory=list)
     modes: list = field(default_factory=list)
     transition_steps: int = 0
+    #: a ContractMonitor: each step it checks the realised error against the bound of that step
+    #: (W_F in F; W^(s) at transition step s; the bound after the dwell in S), the tightest the
+    #: actuator declared, so that a transition bound it breaks is caught
+    monitor: object = None
 
     def __post_init__(self) -> None:
         d = self.design
@@ -222,6 +229,7 @@ class SwitchingLoop:
         self._last_request = None
         self._x_prev: np.ndarray | None = None
         self._still = 0                      # periods the state has not moved (in F)
+        self._y_start: np.ndarray | None = None   # the referenced signals when the request changed
 
     def _switch(self, k: int, to: str) -> None:
         self.switches.append({"k": k, "t": k * self.ts, "from": self.mode, "to": to})
@@ -237,7 +245,13 @@ class SwitchingLoop:
         if self.mode == "fast":
             still = self._x_prev is not None and np.all(np.abs(x - self._x_prev) <= SETTLE_TOL * self._scale)
             self._still = self._still + 1 if still else 0
-            settled = self._still >= SETTLE_STEPS
+            # F has done what it can: the state stopped moving, or the referenced signals came within
+            # the band of F's nearest equilibrium (of the way from where they were at the request)
+            y = d.fast.target.Cs @ x
+            if self._y_start is None:
+                self._y_start = y
+            near = np.all(np.abs(y - tf.values) <= NEAR_BAND * np.maximum(np.abs(tf.values - self._y_start), 1e-12))
+            settled = self._still >= SETTLE_STEPS or near
             if gain and settled and d.T[0].contains(x):
                 self._switch(k, "slow")
         elif not gain and d.fast.negotiation.rci.C.contains(x):
@@ -249,7 +263,7 @@ class SwitchingLoop:
         x = np.concatenate([x_p, self.v])
         r = np.atleast_1d(np.asarray(self.design.slow.loop.reference(k * self.ts), float))
         if tuple(r.tolist()) != self._last_request:
-            self._still = 0
+            self._still, self._y_start = 0, None
         self._decide(k, x, r)
         self._x_prev = x
         inner = (self.design.fast if self.mode == "fast" else self.design.slow).loop
@@ -257,6 +271,10 @@ class SwitchingLoop:
         u = inner.step(k, x_p)
         rec = inner.records[-1]
         solved, in_C = rec.solved, rec.in_C
+        if self.monitor is not None:
+            d = self.design
+            self.monitor.W_x = (d.fast.negotiation.contract.W_x if self.mode == "fast" else
+                                d.W_x_seq[self.s] if self.s is not None and self.s < d.dwell else d.W_x_after)
         if self.mode == "slow" and self.s is not None and self.s < self.design.dwell:
             # transition step s: the S-MPC's step projected onto the admissible steps of T_s
             s = self.s
@@ -346,8 +364,8 @@ def run_switching(case: CaseConfig, port, bench, truth_of, name: str, progress: 
         compared.append({"role": role, "du_max": neg.contract.du_max, "violations": int(truth["violations"]),
                          "infeasible_steps": d.loop.infeasible_steps,
                          "response": response_times(tr["t"], y, sw_case.ref_t, r_vals), "t": tr["t"], "y": y})
-    loop = SwitchingLoop(sd, sw_case.ts)
     mon = monitor_for(sd.fast.model, sd.fast.negotiation.contract.W_x) if monitor_for else None
+    loop = SwitchingLoop(sd, sw_case.ts, monitor=mon)
     trace = drive(loop, bench, f"{name}-switching", sw_case.steps, monitor=mon)
     truth = truth_of(f"{name}-switching")
     rec = run_record("robust", sd.slow.negotiation, sd.slow.mpc, loop, trace, truth, sw_case,

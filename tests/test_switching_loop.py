@@ -107,11 +107,17 @@ def _random_reference(case, rng, n: int):
 def test_random_reference_sequences_switch_with_zero_violations(vehicle, seed):
     case, act = vehicle
     c = _random_reference(case, np.random.default_rng(seed), 6)
+    from controller_node.monitor import ContractMonitor
+
     sd = build_switching(c, LocalActuatorPort(act), BIG, SMALL, progress=False)
-    loop = SwitchingLoop(sd, c.ts)
+    mdl = sd.fast.model.sampled
+    mon = ContractMonitor(mdl.A_m, mdl.B_m, sd.fast.negotiation.contract.W_x)
+    loop = SwitchingLoop(sd, c.ts, monitor=mon)
     bench = LocalBench(c, act, 20)
-    drive(loop, bench, f"random-{seed}", c.steps)
+    drive(loop, bench, f"random-{seed}", c.steps, monitor=mon)
     truth = bench.truth()
+    # every true one-step error within the bound of its step (W_F, W^(s) in a transition, W^(>=D))
+    assert mon.breaches == 0 and mon.checks == c.steps, mon.summary()
     assert truth["violations"] == 0 and truth["max_constraint_ratio"] <= 1 + 1e-9, truth
     assert loop.infeasible_steps == 0
     assert loop.left_C_steps == 0, "a transition step found the true state outside its T_s (or C)"
@@ -119,7 +125,7 @@ def test_random_reference_sequences_switch_with_zero_violations(vehicle, seed):
     # switches alternate and every transition to the slow contract ran its D steps or was left for F
     assert all(a["to"] != b["to"] for a, b in zip(loop.switches, loop.switches[1:]))
     print(f"\nseed {seed}: {len(loop.switches)} switches, {loop.transition_steps} transition steps, "
-          f"max ratio {truth['max_constraint_ratio']:.4f}")
+          f"max ratio {truth['max_constraint_ratio']:.4f}, worst error / its bound {mon.worst_ratio:.3f}")
 
 
 def test_random_sequences_exercise_both_directions(vehicle):
@@ -253,3 +259,24 @@ def test_switching_design_over_zenoh_two_processes(actuator, tmp_path):
     assert rec["response"][0]["response_time"] < rec["compared"][1]["response"][0]["response_time"]
     assert any("switch fast -> slow" in e for e in doc["events"])
     assert (out / "fig6_switching.png").stat().st_size > 10_000
+
+
+def test_switching_on_a_case_it_was_not_tuned_on(tmp_path):
+    """The servo (a third-order plant, Delta U in N m per step) with a [switching] table of its own:
+    the design builds, switches both ways, keeps every true constraint, and reaches the request that
+    the fast contract alone cannot hold (its holdable maximum is 0.930 rad/s)."""
+    from casestudy.reproduce import resolve_case
+
+    case_path, act_path = resolve_case("servo", None)
+    text = case_path.read_text() + ("\n[switching]\ndu_max = [[20.0], [5.0]]\nt = [0.0, 0.5, 8.0]\n"
+                                    "omega_L = [0.0, 1.0, -0.5]\nt_end = 14.0\n")
+    p = tmp_path / "servo_switching.toml"
+    p.write_text(text)
+    case, act = load_case(p), load_actuator(act_path)
+    bench = LocalBench(case, act, 10)
+    rec, compared = run_switching(case, LocalActuatorPort(act), bench, lambda _: bench.truth(), "servo", progress=False)
+    assert rec["violations"] == 0 and rec["infeasible_steps"] == 0 and rec["steps_outside_C"] == 0
+    assert [s["to"] for s in rec["switches"]] == ["slow", "fast"]
+    fast, slow = compared
+    assert fast["response"][0]["response_time"] is None and rec["response"][0]["response_time"] is not None
+    assert abs(rec["response"][0]["value_before_next"] - 1.0) < 0.01
