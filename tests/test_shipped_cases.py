@@ -21,7 +21,10 @@ def result(request, tmp_path_factory):
     name = request.param
     out = tmp_path_factory.mktemp(name)
     # a composite case (several suppliers) resolves to its suppliers' files: actuator None
-    doc = reproduce(out, *resolve_case(ROOT / "cases" / f"{name}.toml", None), substeps=10)
+    # the paper's designs; robust-intersample and switching have their own tests on every case
+    # (tests/test_intersample.py, tests/test_switching_loop.py), which keeps CI short
+    doc = reproduce(out, *resolve_case(ROOT / "cases" / f"{name}.toml", None), substeps=10,
+                    designs=("robust", "nominal"))
     return name, out, doc
 
 
