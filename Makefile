@@ -6,6 +6,11 @@ OUT    ?= results
 CASE   ?=
 CASE_ARG := $(if $(CASE),--case $(CASE),)
 STAMP  := $(VENV)/.installed
+# make demo VIEW=1: the live view at http://127.0.0.1:$(VIEW_PORT)/ (0: any free port), bench on the wall clock
+VIEW   ?=
+VIEW_PORT ?= 8765
+VIEW_ARG := $(if $(VIEW),--view 127.0.0.1:$(VIEW_PORT),)
+CHROMIUM := $(VENV)/.chromium
 
 .PHONY: all demo demo-select test reproduce bench clean
 
@@ -17,14 +22,19 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
-test: $(STAMP)
+# the live view's browser test (tests/test_view.py) needs Chromium: the Debian package, when apt-get exists
+$(CHROMIUM): | $(STAMP)
+	command -v chromium >/dev/null || (command -v apt-get >/dev/null && (apt-get install -y -q chromium >/dev/null 2>&1 || (apt-get update -q >/dev/null 2>&1 && apt-get install -y -q chromium >/dev/null 2>&1))) || true
+	touch $(CHROMIUM)
+
+test: $(STAMP) $(CHROMIUM)
 	$(PY) -m pytest -q
 
 reproduce: $(STAMP)
 	$(PY) -m casestudy.reproduce --out $(OUT) $(CASE_ARG)
 
 demo: $(STAMP)
-	$(PY) -m casestudy.demo --out $(OUT) $(CASE_ARG)
+	$(PY) -m casestudy.demo --out $(OUT) $(CASE_ARG) $(VIEW_ARG)
 
 # three steering suppliers of different quality; controller-node select ranks them (docs/selection.md)
 demo-select: $(STAMP)

@@ -90,13 +90,13 @@ def start_composite(case_path, env: dict, ports: dict[str, int], bench_port: int
     return procs, eps + [f"tcp/127.0.0.1:{bench_port}"]
 
 
-def run_demo(case_path, out: Path, realtime: bool = False) -> int:
+def run_demo(case_path, out: Path, realtime: bool = False, view: str | None = None, hold: float = 30.0) -> int:
     """``make demo CASE=<composite case>``: the supplier nodes, the bench and the controller as
     processes; prints the short table. Returns the exit status."""
     import json
     import time
 
-    from .demo import _env, free_port, print_short_table, stop
+    from .demo import _env, free_port, print_short_table, run_controller, stop
 
     t0 = time.perf_counter()
     comp = composition_of(case_path)
@@ -113,7 +113,7 @@ def run_demo(case_path, out: Path, realtime: bool = False) -> int:
                "--listen", f"tcp/127.0.0.1:{c_port}", "--out", str(out), "--wait", "30"]
         for ep in eps:
             cmd += ["--connect", ep]
-        ctl = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+        ctl = run_controller(cmd, env, 1800 if view else 600, view, hold)
     finally:
         statuses = [stop(p) for p in procs]
     if ctl.returncode != 0:

@@ -4,6 +4,8 @@ Starts ``actuator-node serve`` (private actuator model, bench) and ``controller-
 (negotiation, C, MPC) in peer mode with explicit loopback endpoints and multicast scouting off,
 waits for the controller to finish all five robust contracts and the nominal comparison, stops
 the actuator cleanly (SIGTERM), and prints a short table. Results go to --out (default results/).
+With --view 127.0.0.1:PORT (``make demo VIEW=1``) the bench runs on the wall clock and the
+controller serves its live view (controller_node.view) there, printing the address.
 """
 
 from __future__ import annotations
@@ -73,6 +75,37 @@ def stop(proc: subprocess.Popen, timeout: float = 10.0) -> int:
     return proc.returncode
 
 
+#: with --view: seconds the page stays up after the run (make demo VIEW=1)
+VIEW_HOLD = 30.0
+
+
+def run_controller(cmd: list[str], env: dict, timeout: float, view: str | None = None,
+                   hold: float = VIEW_HOLD) -> subprocess.CompletedProcess:
+    """``controller-node run`` as a process; with ``view`` (127.0.0.1:PORT) it serves the live
+    view and its "live view: URL" lines are printed as they come (the rest of stdout, and stderr,
+    are returned as with ``capture_output``)."""
+    if not view:
+        return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
+    cmd = [*cmd, "--view", view, "--view-hold", f"{hold:g}"]
+    import tempfile
+
+    with tempfile.TemporaryFile("w+") as err:
+        proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=err, text=True)
+        lines = []
+        timer = threading.Timer(timeout, proc.kill)
+        timer.start()
+        try:
+            for line in proc.stdout:
+                lines.append(line)
+                if line.startswith("live view:"):
+                    print(f"demo: {line.strip()}", flush=True)
+            proc.wait()
+        finally:
+            timer.cancel()
+        err.seek(0)
+        return subprocess.CompletedProcess(cmd, proc.returncode, "".join(lines), err.read())
+
+
 def _has_switching(case: Path) -> bool:
     from protocol.casefile import read_case_file
 
@@ -127,7 +160,14 @@ def main(argv=None) -> int:
     ap.add_argument("--actuator", type=Path, default=None,
                     help="the supplier's file (default: cases/<name>_actuator.toml beside the case)")
     ap.add_argument("--realtime", action="store_true", help="bench on the wall clock (default: lockstep)")
+    ap.add_argument("--view", metavar="127.0.0.1:PORT",
+                    help="serve the controller's live view at http://127.0.0.1:PORT/ (PORT 0: any free port) and "
+                         "run the bench on the wall clock (--realtime); make demo VIEW=1")
+    ap.add_argument("--view-hold", type=float, default=VIEW_HOLD, metavar="SECONDS",
+                    help=f"with --view: keep the page up this long after the run (default {VIEW_HOLD:g})")
     args = ap.parse_args(argv)
+    if args.view:
+        args.realtime = True       # the live view shows the loop at the wall-clock T_s
     from casestudy.reproduce import resolve_case
     from protocol.config import ConfigError
 
@@ -139,7 +179,7 @@ def main(argv=None) -> int:
     if args.actuator is None:      # a composite case: one file per supplier (casestudy.composition)
         from casestudy.composition import run_demo
 
-        return run_demo(args.case, args.out, args.realtime)
+        return run_demo(args.case, args.out, args.realtime, view=args.view, hold=args.view_hold)
     t0 = time.perf_counter()
     a_port, c_port = free_port(), free_port()
     print(f"demo: actuator-node on tcp/127.0.0.1:{a_port}, controller-node on tcp/127.0.0.1:{c_port}", flush=True)
@@ -150,7 +190,7 @@ def main(argv=None) -> int:
                "--out", str(args.out), "--wait", "30"]
         if _has_switching(args.case):   # the case's switching design runs too (issue 9)
             cmd += ["--designs", "robust,nominal,switching"]
-        ctl = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=300)
+        ctl = run_controller(cmd, _env(), 1800 if args.view else 300, args.view, args.view_hold)
     finally:
         a_status = stop(act)
     if ctl.returncode != 0:

@@ -86,6 +86,12 @@ def build_parser() -> argparse.ArgumentParser:
                           "agreed Delta U lie inside the agreed ones and its U_a contains the agreed U, then keep "
                           "the contract and C, else refuse (exit 7); renegotiate: the same check, else negotiate "
                           "a new contract (docs/selection.md, 'Substitution')")
+    run.add_argument("--view", metavar="127.0.0.1:PORT",
+                     help="serve the live view (negotiation rounds, a section of C with the state, the outputs "
+                          "against their limits, the events) at http://127.0.0.1:PORT/, JSON at /api/state; "
+                          "PORT 0: any free port; loopback only (README, 'Live view')")
+    run.add_argument("--view-hold", type=number_arg(positive=False), default=0.0, metavar="SECONDS",
+                     help="with --view: keep serving the page this long after the run ends (default 0)")
     add_zenoh_args(run)
     from .selection_cli import add_parser as _add_select
 
@@ -263,9 +269,19 @@ def cmd_run(args) -> int:
                           "composite case")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    view = None
+    if args.view:                  # the live view (controller_node.view): the controller's side only
+        from .view import ViewStore, start_view
+
+        view = start_view(ViewStore(case), args.view)
+        print(f"live view: {view.url}", flush=True)
+    elif args.view_hold:
+        raise ConfigError("--view-hold: needs --view")
     cfg = make_config(args.zenoh_config, args.listen, args.connect)
     session = open_session(cfg)
     runs, events = [], []
+    if view is not None:
+        view.store.attach_events(events)
     watch = None
     status = 0
     t_neg = 0.0
@@ -300,6 +316,12 @@ def cmd_run(args) -> int:
             port = ZenohActuatorPort(session, keys, args.timeout, retries=args.retries,
                                      controller_id=args.controller_id)
         bench = ZenohBench(session, keys, args.timeout, watch=watch, busy_wait=args.wait)
+        if view is not None:
+            from .view import ViewedActuatorPort, ViewedPlantPort
+
+            port = ViewedActuatorPort(port, view.store)
+            bench = ViewedPlantPort(bench, view.store, case.plant.m)
+            view.store.status("negotiating")
         resumed = None
         fp = _channel_fingerprint(case)
         if args.state_dir:
@@ -315,10 +337,14 @@ def cmd_run(args) -> int:
                 return refused_status
         for design, du in plan:
             if design == "switching":        # issue 9: two contracts, switched during the loop
-                from .switch_loop import run_switching_zenoh
+                from .switch_loop import run_switching_zenoh, switching_case
 
+                sw_name = _loop_id(case, "switching", case.switching.du_slow)
+                live = {} if view is None else {
+                    "on_design": lambda sd: view.store.begin_switching(sw_name, sd, switching_case(case)),
+                    "on_switch": lambda sw: view.store.switched(sw_name, sw)}
                 run, failure = run_switching_zenoh(case, port, bench, args.controller_id, quantity_names, events,
-                                                   _loop_id(case, "switching", case.switching.du_slow))
+                                                   sw_name, **live)
                 status = {None: 0, "actuator_lost": EXIT_ACTUATOR_LOST, "bench_protocol": EXIT_BENCH_PROTOCOL}[failure]
                 if run is not None:
                     runs.append(run)
@@ -355,6 +381,8 @@ def cmd_run(args) -> int:
             d = build_controller(case, model, neg, design)
             mon = ContractMonitor(model.sampled.A_m, model.sampled.B_m, neg.contract.W_x)
             loop_id = _loop_id(case, design, neg.contract.du_max)
+            if view is not None:
+                view.store.begin_design(loop_id, design, d, case)
             log.info("%s design, du_max %s: C has %d %s (%s); closed loop %s", design,
                      np.array2string(neg.contract.du_max, precision=4), neg.rci.C.n_rows,
                      "facets" if neg.rci.method == "exact" else "lifted rows", neg.rci.method, loop_id)
@@ -421,6 +449,11 @@ def cmd_run(args) -> int:
         if watch is not None:
             watch.close()
         session.close()
+        if view is not None:
+            view.store.status("run ended" if status == 0 else f"stopped (exit status {status})")
+            if args.view_hold > 0:
+                print(f"live view: serving {view.url} for {args.view_hold:g} s more", flush=True)
+            view.close(args.view_hold)
 
 
 def cmd_rci(args) -> int:

@@ -175,6 +175,7 @@ def negotiate(
     declaration: Declaration | None = None,
     rci: Callable[[ConstraintSet], RCIResult] | None = None,
     intersample: int | None = None,
+    on_round: Callable[[Attempt], None] | None = None,
 ) -> NegotiationResult:
     """Run Algorithm 1 and return the accepted contract with its (certified) RCI set.
 
@@ -202,6 +203,8 @@ def negotiate(
         ``robust``): the actuator is asked for its inter-sample bounds as well and K gets the
         rows of :mod:`controller_node.intersample` on a grid of this many intervals per period.
         None: the paper's design.
+    on_round : called with each :class:`Attempt` as soon as its round ends (the live view,
+        :mod:`controller_node.view`); default: the port's ``on_round`` attribute, if it has one.
     """
     t0 = time.perf_counter()
     sp = model.sampled
@@ -234,7 +237,15 @@ def negotiate(
         raise NegotiationError(f"U_p n U_a is empty: plant allows [{limits.u_lo.tolist()}, {limits.u_hi.tolist()}], "
                                f"actuator declares [{decl.u_min.tolist()}, {decl.u_max.tolist()}]")
     lim = limits.with_input_range(u_lo, u_hi)
-    attempts: list[Attempt] = []
+    on_round = on_round if on_round is not None else getattr(port, "on_round", None)
+
+    class _Attempts(list):
+        def append(self, att):
+            super().append(att)
+            if on_round is not None:
+                on_round(att)
+
+    attempts: list[Attempt] = _Attempts()
     best: tuple[Contract, ConstraintSet, RCIResult] | None = None
     e_dir = None
     if equilibria is not None:

@@ -212,6 +212,8 @@ class SwitchingLoop:
     #: (W_F in F; W^(s) at transition step s; the bound after the dwell in S), the tightest the
     #: actuator declared, so that a transition bound it breaks is caught
     monitor: object = None
+    #: called with each switch's record as it happens (the live view, controller_node.view)
+    on_switch: object = None
 
     def __post_init__(self) -> None:
         d = self.design
@@ -234,6 +236,8 @@ class SwitchingLoop:
     def _switch(self, k: int, to: str) -> None:
         self.switches.append({"k": k, "t": k * self.ts, "from": self.mode, "to": to})
         log.info("t = %.3f s: switch %s -> %s", k * self.ts, self.mode, to)
+        if self.on_switch is not None:
+            self.on_switch(self.switches[-1])
         self.mode = to
         self.s = 0 if to == "slow" else None
 
@@ -332,7 +336,7 @@ def response_times(t: np.ndarray, y: np.ndarray, ref_t: np.ndarray, r: np.ndarra
 
 
 def run_switching(case: CaseConfig, port, bench, truth_of, name: str, progress: bool = True,
-                  monitor_for=None, on_agreed=None) -> tuple[dict, list[dict]]:
+                  monitor_for=None, on_agreed=None, on_switch=None) -> tuple[dict, list[dict]]:
     """The switching design of ``case`` ([switching]) against ``bench`` (a PlantPort), with the two
     fixed contracts run on the same reference for comparison. ``truth_of(loop_id)`` gives a loop's
     truth record (violations, ratios); ``monitor_for(model, W_x)`` an optional contract monitor per
@@ -365,7 +369,7 @@ def run_switching(case: CaseConfig, port, bench, truth_of, name: str, progress: 
                          "infeasible_steps": d.loop.infeasible_steps,
                          "response": response_times(tr["t"], y, sw_case.ref_t, r_vals), "t": tr["t"], "y": y})
     mon = monitor_for(sd.fast.model, sd.fast.negotiation.contract.W_x) if monitor_for else None
-    loop = SwitchingLoop(sd, sw_case.ts, monitor=mon)
+    loop = SwitchingLoop(sd, sw_case.ts, monitor=mon, on_switch=on_switch)
     trace = drive(loop, bench, f"{name}-switching", sw_case.steps, monitor=mon)
     truth = truth_of(f"{name}-switching")
     rec = run_record("robust", sd.slow.negotiation, sd.slow.mpc, loop, trace, truth, sw_case,
@@ -404,7 +408,7 @@ def _signal(trace: dict, model, sig) -> np.ndarray:
 
 
 def run_switching_zenoh(case: CaseConfig, port, bench, controller_id: str, quantity_names, events: list,
-                        name: str) -> tuple[dict | None, str | None]:
+                        name: str, on_design=None, on_switch=None) -> tuple[dict | None, str | None]:
     """:func:`run_switching` over Zenoh (``controller-node run --designs ...,switching``): both
     contracts negotiated, the transition bounds asked, the fast contract (the envelope of every
     step) accepted and the bench bound to its session; then the two fixed contracts and the
@@ -422,6 +426,8 @@ def run_switching_zenoh(case: CaseConfig, port, bench, controller_id: str, quant
         if not ack.accepted:
             raise RemoteError("REFUSED", ack.message)
         bench.bind(controller_id, port.session_key)
+        if on_design is not None:   # the live view: the loops about to run and their sets
+            on_design(sd)
 
     def monitor_for(model, W_x):
         mon = ContractMonitor(model.sampled.A_m, model.sampled.B_m, W_x)
@@ -435,7 +441,8 @@ def run_switching_zenoh(case: CaseConfig, port, bench, controller_id: str, quant
         return truth
 
     try:
-        rec, _ = run_switching(case, port, bench, truth_of, name, monitor_for=monitor_for, on_agreed=on_agreed)
+        rec, _ = run_switching(case, port, bench, truth_of, name, monitor_for=monitor_for, on_agreed=on_agreed,
+                               on_switch=on_switch)
     except ActuatorLost as exc:
         events.append(f"{name}: {exc}; stopped commanding")
         print(f"controller-node: error: {exc}", file=sys.stderr)
