@@ -17,9 +17,10 @@ import numpy as np
 import zenoh
 
 from protocol import (
-    MAX_PAYLOAD_BYTES, BenchReport, Command, ErrorCode, LoopStart, PlantState, ProtocolError, decode, encode,
+    MAX_PAYLOAD_BYTES, BenchReport, Command, ErrorCode, LoopStart, PlantState, ProtocolError, decode,
 )
 from protocol.auth import command_tag, request_tag, tag_ok
+from protocol.codec import encode_state
 from protocol.tap import tap
 
 from .bench_loop import BenchLoop, Session
@@ -245,7 +246,8 @@ class BenchQueryables:
             self._publish_state(msg)
 
     def _publish_state(self, msg: PlantState) -> None:
-        data = encode(msg, revalidate=False)
+        # = encode(msg): the wire map built directly (protocol.codec.encode_state)
+        data = encode_state(msg.loop_id, msg.seq, msg.k, msg.t, msg.x_p, msg.u_held, msg.auth, msg.realtime)
         tap("actuator", "put", self.keys.plant_state, data)
         try:
             self._state_pub.put(data)

@@ -6,7 +6,7 @@ Checks REV out into a temporary git worktree, then alternates: this tree, REV, t
 (`--rounds` times each). Each run starts that tree's own `actuator-node serve` (lockstep, vehicle
 case), negotiates the 0.3 degree contract with that tree's controller code, runs `--loops` closed
 loops of 34 steps and takes the median of the bench's per-loop median latency (state published ->
-command received). Prints every run and the median of each side. This machine's run-to-run spread
+command received), and of the per-loop p99. Prints every run and the median of each side. This machine's run-to-run spread
 is several percent, hence the pairing and the rounds. Not part of `make bench` (it needs git).
 """
 
@@ -50,25 +50,28 @@ try:
     bench = ZenohBench(s, keys, timeout=5)
     if hasattr(bench, "bind"):
         bench.bind(p.controller_id, p.session_key)
-    lat = []
+    lat, p99 = [], []
     for r in range(int(sys.argv[2])):
         loop = ControlLoop(mpc, model, case.reference, case.ref_index, neg.contract.u_lo, neg.contract.u_hi, case.ts)
         drive(loop, bench, f"ab-{r}", 34)
-        lat.append(bench.report(f"ab-{r}").latency_median)
+        rep = bench.report(f"ab-{r}")
+        lat.append(rep.latency_median)
+        p99.append(rep.latency_p99)
     bench.close()
-    print(statistics.median(lat))
+    print(statistics.median(lat), statistics.median(p99))
 finally:
     s.close()
     stop(act)
 '''
 
 
-def _one(tree: Path, loops: int) -> float:
+def _one(tree: Path, loops: int) -> tuple[float, float]:
     out = subprocess.run([sys.executable, "-c", RUN, str(tree), str(loops)], cwd=str(tree), capture_output=True,
                          text=True, timeout=600)
     if out.returncode != 0:
         raise RuntimeError(f"{tree}: {out.stderr.strip()[-500:]}")
-    return float(out.stdout.strip().splitlines()[-1])
+    med, p99 = out.stdout.strip().splitlines()[-1].split()
+    return float(med), float(p99)
 
 
 def main(argv=None) -> int:
@@ -86,13 +89,15 @@ def main(argv=None) -> int:
             for i in range(args.rounds):
                 ours.append(_one(ROOT, args.loops))
                 theirs.append(_one(base, args.loops))
-                print(f"round {i + 1}: this tree {ours[-1] * 1e6:.0f} us, {args.base} {theirs[-1] * 1e6:.0f} us",
-                      flush=True)
+                print(f"round {i + 1}: this tree {ours[-1][0] * 1e6:.0f} us (p99 {ours[-1][1] * 1e6:.0f} us), "
+                      f"{args.base} {theirs[-1][0] * 1e6:.0f} us (p99 {theirs[-1][1] * 1e6:.0f} us)", flush=True)
         finally:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(base)], capture_output=True)
-    a, b = statistics.median(ours), statistics.median(theirs)
+    a, b = statistics.median(m for m, _ in ours), statistics.median(m for m, _ in theirs)
+    pa, pb = statistics.median(p for _, p in ours), statistics.median(p for _, p in theirs)
     print(f"loop latency, median of {args.rounds} runs x {args.loops} loops: this tree {a * 1e6:.0f} us, "
-          f"{args.base} {b * 1e6:.0f} us, ratio {a / b:.3f}")
+          f"{args.base} {b * 1e6:.0f} us, ratio {a / b:.3f}; per-loop p99 (median): {pa * 1e6:.0f} us vs "
+          f"{pb * 1e6:.0f} us")
     return 0
 
 

@@ -13,6 +13,9 @@ Sections (each is also a script of its own in benchmarks/):
 * ``pipeline``    negotiation + C + MPC setup per contract, every shipped case and random cascades
                   (target <= 10 s and 2 GB each)
 * ``zenoh``, ``load``  round trips over Zenoh vs a raw get(), concurrent sessions
+* ``latency``     the lockstep loop's state-to-command latency beside a raw pub/sub ping-pong between
+                  two processes (the floor, same run; target median <= 2x), and a short real-time
+                  loop's deadline misses
 * ``sessions``    another client's error-set p99 while a third peer floods (target <= 50 ms), RSS growth
 * ``disclosure``  how precisely omega_n and zeta of the vehicle's actuator can be fitted from its replies
                   (exact, rounded to 4..1 digits, with a menu), and what each setting costs in
@@ -33,7 +36,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-SECTIONS = ("error_sets", "rci", "implicit", "mpc", "pipeline", "zenoh", "load", "sessions", "disclosure")
+SECTIONS = ("error_sets", "rci", "implicit", "mpc", "pipeline", "zenoh", "latency", "load", "sessions",
+            "disclosure")
 
 
 def _run(module: str, argv: list[str]) -> None:
@@ -61,7 +65,7 @@ def main(argv=None) -> int:
     print("make bench: BLAS pinned to one thread (threadpoolctl), as in both nodes\n", flush=True)
     want = set(args.only or SECTIONS)
     if args.skip_zenoh:
-        want -= {"zenoh", "load", "sessions"}
+        want -= {"zenoh", "latency", "load", "sessions"}
     if args.skip_load:
         want.discard("load")
     q = args.quick
@@ -72,6 +76,7 @@ def main(argv=None) -> int:
         ("mpc", "bench_mpc", ["--steps", "500", "--skip-large"] if q else []),
         ("pipeline", "bench_pipeline", ["--quick"] if q else []),
         ("zenoh", "bench_zenoh", None),
+        ("latency", "bench_latency", ["--rounds", "5"] if q else []),
         ("load", "bench_load", []),
         ("sessions", "bench_sessions", ["--quick"] if q else []),
         ("disclosure", "bench_disclosure", ["--quick"] if q else []),

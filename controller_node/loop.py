@@ -10,6 +10,7 @@ to Delta U and U so that the command itself still honours the contract.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -77,13 +78,15 @@ class ControlLoop:
         """The measured x_p(k) as a checked array; ``v_measured`` (the command the bench held, if
         it says) replaces v, and a difference from ours counts as a command not applied. Shared by
         :class:`controller_node.switch_loop.SwitchingLoop`, which has the same counters."""
+        # plain Python on these few numbers: numpy's allclose/isfinite cost more than the MPC
         x_p = np.asarray(x_p, float).ravel()
         if v_measured is not None:
             v_measured = np.asarray(v_measured, float).reshape(self.model.m)
-            if not np.allclose(v_measured, self.v, rtol=0, atol=1e-12):
+            # np.allclose(v_measured, self.v, rtol=0, atol=1e-12): equal (also inf) or within atol
+            if not all(a == b or abs(a - b) <= 1e-12 for a, b in zip(v_measured.tolist(), self.v.tolist())):
                 self.commands_not_applied += 1
             self.v = v_measured
-        if x_p.shape != (self.model.sampled.plant.n,) or not np.all(np.isfinite(x_p)):
+        if x_p.shape != (self.model.sampled.plant.n,) or not all(map(math.isfinite, x_p.tolist())):
             raise ValueError(f"plant state must be {self.model.sampled.plant.n} finite numbers")
         return x_p
 
@@ -117,8 +120,10 @@ class ControlLoop:
                 du = np.zeros(self.model.m)
         if not res.in_C:
             self.left_C_steps += 1
-        du = np.clip(du, -self.mpc.du_max, self.mpc.du_max)
-        u = np.clip(self.v + du, self.u_lo, self.u_hi)
+        # np.clip(a, lo, hi) is minimum(maximum(a, lo), hi); the ufuncs directly skip its wrappers
+        du_max = self.mpc.du_max
+        du = np.minimum(np.maximum(du, -du_max), du_max)
+        u = np.minimum(np.maximum(self.v + du, self.u_lo), self.u_hi)
         du = u - self.v
         self.records.append(StepRecord(k, t, x_p, self.v.copy(), du, u, r, tgt.values, res.solved, res.in_C))
         self.v = u
@@ -149,28 +154,60 @@ def as_observation(st) -> Observation:
     return Observation(st.k, st.as_array(), None if st.u_held is None else np.array(st.u_held))
 
 
+class _Stepper:
+    """One step of :func:`drive` per observation: checks the last prediction with the monitor,
+    records what was measured and returns the next command (None once instant ``steps`` is
+    reached). It is called by :func:`drive` itself, or by a plant port that runs the loop in its
+    own receive callback (:meth:`controller_node.remote.ZenohBench.run_lockstep`); one call at a
+    time either way."""
+
+    def __init__(self, loop: ControlLoop, steps: int, monitor=None):
+        self.loop, self.steps, self.monitor = loop, steps, monitor
+        self.xs: list = []
+        self.ks: list = []
+        self.last: Observation | None = None
+        self._prev: tuple | None = None           # (observation, command) of the last step
+
+    def __call__(self, obs: Observation):
+        prev = self._prev
+        if prev is not None and self.monitor is not None and obs.k == prev[0].k + 1:
+            held = prev[1] if obs.u_held is None else obs.u_held
+            self.monitor.update(prev[0].k, prev[0].x_p, held, obs.x_p)
+        self.last = obs
+        if obs.k >= self.steps:
+            self._prev = None
+            return None
+        self.xs.append(obs.x_p)
+        self.ks.append(obs.k)
+        u = self.loop.step(obs.k, obs.x_p, obs.u_held)
+        self._prev = (obs, u)
+        return u
+
+
 def drive(loop: ControlLoop, plant: PlantPort, loop_id: str, steps: int, monitor=None) -> dict:
     """Run until instant ``steps``: measure x_p(k), command u(k) = kappa_MPC(x(k)), repeat.
 
     With a ``monitor`` (:class:`controller_node.monitor.ContractMonitor`) every one-step
     prediction error is checked against W_x. Returns the controller's trace: what it measured
-    and what it commanded (never actuator data).
+    and what it commanded (never actuator data). A lockstep plant port that offers
+    ``run_lockstep`` (the Zenoh bench) runs the steps in its receive callback, so that no
+    thread hand-off lies between a plant state and the command it answers.
     """
     obs = as_observation(plant.reset(loop_id))
-    xs, ks = [], []
-    while obs.k < steps:
-        xs.append(obs.x_p)
-        ks.append(obs.k)
-        u = loop.step(obs.k, obs.x_p, obs.u_held)
-        nxt = as_observation(plant.apply(loop_id, obs.k, u))
-        if monitor is not None and nxt.k == obs.k + 1:
-            held = u if nxt.u_held is None else nxt.u_held
-            monitor.update(obs.k, obs.x_p, held, nxt.x_p)
-        obs = nxt
+    stepper = _Stepper(loop, steps, monitor)
+    run = getattr(plant, "run_lockstep", None)
+    if run is not None and getattr(plant, "realtime", None) is False:
+        run(loop_id, obs, stepper)
+    else:
+        u = stepper(obs)
+        while u is not None:
+            obs = as_observation(plant.apply(loop_id, obs.k, u))
+            u = stepper(obs)
+    ks, obs = stepper.ks, stepper.last
     return {
         "t": np.array(ks) * loop.ts,
         "k": np.array(ks),
-        "x_p": np.array(xs),
+        "x_p": np.array(stepper.xs),
         "x_p_final": obs.x_p,
         "u": np.array([r.u for r in loop.records]),
         "v": np.array([r.v for r in loop.records]),

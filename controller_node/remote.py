@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 import math
 import queue
+import threading
 import time
 import uuid
 
@@ -17,14 +18,16 @@ import numpy as np
 import zenoh
 
 from protocol import (
-    ActuatorDeclaration, BenchReport, Command, ContractAck, ContractAcceptance, ErrorCode, ErrorReply, ErrorSetReply,
+    ActuatorDeclaration, BenchReport, ContractAck, ContractAcceptance, ErrorCode, ErrorReply, ErrorSetReply,
     ErrorSetRequest, Keys, LoopStart, PlantState, ProtocolError, content_hash, decode, encode,
 )
+from protocol.codec import encode_command
 from protocol.auth import command_tag, request_tag, state_tag, tag_ok
 from protocol.messages import DEFAULT_CONTROLLER_ID, ContractQuery, SwitchBoundsReply, SwitchBoundsRequest
 
 from protocol.tap import tap
 
+from .loop import Observation
 from .negotiation import Contract, Declaration, ErrorSetAnswer
 
 __all__ = ["ActuatorLost", "ActuatorUnavailable", "RemoteError", "BenchProtocolError", "ZenohActuatorPort",
@@ -241,6 +244,18 @@ class ZenohActuatorPort:
         return ack
 
 
+class _Run:
+    """A lockstep loop that :meth:`ZenohBench.run_lockstep` steps in the state callback."""
+
+    __slots__ = ("loop_id", "handler", "k", "progress", "done", "error")
+
+    def __init__(self, loop_id: str, handler, k: int):
+        self.loop_id, self.handler, self.k = loop_id, handler, k
+        self.progress = time.monotonic()      # when the last fresh state arrived
+        self.done = threading.Event()
+        self.error: BaseException | None = None
+
+
 class ZenohBench:
     """:class:`controller_node.loop.PlantPort` over Zenoh: commands out, plant states in.
 
@@ -269,6 +284,8 @@ class ZenohBench:
         self._last_state_seq = -1
         self._controller_id = DEFAULT_CONTROLLER_ID
         self._key: str | None = None
+        self._run: _Run | None = None              # a lockstep loop stepped in the callback
+        self._run_lock = threading.Lock()
         self._sub = session.declare_subscriber(keys.plant_state, self._on_state)
         # DROP: a third peer subscribed to the commands that stops reading must not stall this loop
         self._pub = session.declare_publisher(keys.command, congestion_control=zenoh.CongestionControl.DROP,
@@ -282,11 +299,103 @@ class ZenohBench:
         data = sample.payload.to_bytes()
         tap("controller", "sub-in", sample.key_expr, data)
         try:
-            self._states.put_nowait(decode(data, PlantState))
+            st = decode(data, PlantState)
         except ProtocolError:
             self.dropped += 1
+            return
+        if self._run is not None:
+            self._step_in_callback(st)
+            return
+        try:
+            self._states.put_nowait(st)
         except queue.Full:
             self.dropped += 1          # a flood: the loop reads the newest states only anyway
+
+    def _step_in_callback(self, st: PlantState) -> None:
+        """Lockstep (:meth:`run_lockstep`): the same rules as :meth:`apply`, and the next command
+        computed and published right here, on Zenoh's receive thread. The lock keeps one step at
+        a time (states of other peers can arrive on other threads); the command is published
+        after it is released."""
+        with self._run_lock:
+            run = self._run
+            if run is None or run.done.is_set():
+                self.dropped += 1
+                return
+            if st.loop_id != run.loop_id:
+                self.dropped += 1     # another loop's
+                return
+            if not self._genuine(st):
+                return
+            if st.seq <= self._last_state_seq or st.k <= run.k:
+                self.dropped += 1     # a replay of a genuine state
+                return
+            if st.k != run.k + 1:
+                run.error = BenchProtocolError(f"the lockstep bench sent k = {st.k} after the command for "
+                                               f"k = {run.k} (want {run.k + 1}); stopping the loop")
+                run.done.set()
+                return
+            self._last_state_seq = st.seq
+            run.progress = time.monotonic()
+            try:
+                u = run.handler(Observation(st.k, st.as_array(), None if st.u_held is None
+                                            else np.array(st.u_held)))
+                data = None if u is None else self._command(run.loop_id, st.k, u)
+            except BaseException as exc:     # handed to the waiting thread, raised there
+                run.error = exc
+                run.done.set()
+                return
+            run.k = st.k
+            if data is None:
+                run.done.set()
+                return
+        self._put(data)
+
+    def run_lockstep(self, loop_id: str, first, handler) -> None:
+        """Run a lockstep loop from its first observation (what :meth:`reset` returned, as an
+        :class:`~controller_node.loop.Observation`): ``handler(obs)`` gives the command for
+        obs.k, or None to stop. The first command is computed here; every later one in the
+        state subscriber's callback, as each state arrives. This thread only waits: for the end,
+        or raises what :meth:`apply` would (ActuatorLost, ActuatorUnavailable after ``timeout``
+        without a fresh state, BenchProtocolError) and anything the handler raised."""
+        if self.realtime is not False:
+            raise ValueError("run_lockstep needs a lockstep bench (reset first)")
+        u = handler(first)
+        if u is None:
+            return
+        run = _Run(loop_id, handler, first.k)
+        data = self._command(loop_id, first.k, u)
+        with self._run_lock:
+            while not self._states.empty():
+                self._states.get_nowait()
+            self._run = run
+        try:
+            self._put(data)
+            while not run.done.wait(0.05):
+                self._check_alive()
+                if time.monotonic() - run.progress > self.timeout:
+                    with self._run_lock:
+                        if run.done.is_set():
+                            break
+                        run.done.set()
+                        k = run.k
+                    raise ActuatorUnavailable(f"no plant state after k = {k} within {self.timeout:g} s")
+        finally:
+            with self._run_lock:
+                run.done.set()
+                self._run = None
+        if run.error is not None:
+            raise run.error
+
+    def _command(self, loop_id: str, k: int, u) -> bytes:
+        u = np.asarray(u, float).tolist()
+        auth = None if self._key is None else command_tag(self._key, loop_id, self._seq, k, u)
+        data = encode_command(loop_id, self._seq, k, u, auth)   # = encode(Command(...)), checked
+        self._seq += 1
+        return data
+
+    def _put(self, data: bytes) -> None:
+        tap("controller", "put", self.keys.command, data)
+        self._pub.put(data)
 
     def _genuine(self, st: PlantState) -> bool:
         key = self._key
@@ -334,12 +443,7 @@ class ZenohBench:
         return st
 
     def apply(self, loop_id: str, k: int, u) -> PlantState:
-        u = np.asarray(u, float).tolist()
-        auth = None if self._key is None else command_tag(self._key, loop_id, self._seq, k, u)
-        data = encode(Command(loop_id=loop_id, seq=self._seq, k=k, u=u, auth=auth), revalidate=False)
-        tap("controller", "put", self.keys.command, data)
-        self._pub.put(data)
-        self._seq += 1
+        self._put(self._command(loop_id, k, u))
         deadline = time.monotonic() + self.timeout
         newest = None
         while True:

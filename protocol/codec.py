@@ -262,7 +262,7 @@ def _decode(payload: Any, allowed: Optional[tuple[str, ...]]) -> ProtocolMessage
         )
     fast = _HOT.get(kind)
     if fast is not None and fast(data):
-        return cls.model_construct(**data)
+        return _construct(cls, data)
 
     try:
         return cls.model_validate(data)
@@ -335,6 +335,74 @@ def _fast_command(d: dict) -> bool:
 
 
 _HOT = {"plant_state": _fast_state, "command": _fast_command}
+
+_NO_DEFAULT = object()
+
+
+@functools.lru_cache(maxsize=8)
+def _layout_of(cls) -> Optional[tuple]:
+    """(name, default) of every field of ``cls`` in order, or None where ``model_construct``
+    does more than fill defaults (aliases, post-init)."""
+    if cls.__pydantic_post_init__ or cls.__pydantic_root_model__ or cls.model_config.get("extra") == "allow":
+        return None
+    out = []
+    for name, f in cls.__pydantic_fields__.items():
+        if f.alias is not None or f.validation_alias is not None or f.default_factory is not None:
+            return None
+        out.append((name, _NO_DEFAULT if f.is_required() else f.default))
+    return tuple(out)
+
+
+def _construct(cls, data: dict):
+    """``cls.model_construct(**data)`` for the loop's two kinds, without its per-field alias
+    look-ups (a quarter of a decode): the same ``__dict__`` (fields in order, defaults filled)
+    and fields set. ``data`` passed the fast check, so it holds field names only."""
+    layout = _layout_of(cls)
+    if layout is None:
+        return cls.model_construct(**data)
+    values = {}
+    for name, default in layout:
+        v = data.get(name, default)
+        if v is not _NO_DEFAULT:
+            values[name] = v
+    m = cls.__new__(cls)
+    object.__setattr__(m, "__dict__", values)
+    object.__setattr__(m, "__pydantic_fields_set__", set(data))
+    object.__setattr__(m, "__pydantic_extra__", None)
+    object.__setattr__(m, "__pydantic_private__", None)
+    return m
+
+
+def encode_command(loop_id: str, seq: int, k: int, u: list, auth: Optional[str]) -> bytes:
+    """``encode(Command(loop_id=..., seq=..., k=..., u=..., auth=...))``, the same bytes, on the
+    loop's path: the wire map is built directly and passes the fast check above (a strict subset
+    of what the model accepts); anything else is built and validated by the model, so an
+    invalid command still never leaves (pydantic's ValidationError, as from the constructor)."""
+    d = {"schema_version": PROTOCOL_VERSION, "kind": "command", "loop_id": loop_id, "seq": seq, "k": k, "u": u}
+    if auth is not None:
+        d["auth"] = auth
+    if not _fast_command(d):
+        from .messages import Command
+
+        return encode(Command(loop_id=loop_id, seq=seq, k=k, u=u, auth=auth), revalidate=False)
+    return msgpack.packb(d, use_bin_type=True)
+
+
+def encode_state(loop_id: str, seq: int, k: int, t: float, x_p: list, u_held: Optional[list],
+                 auth: Optional[str], realtime: Optional[bool] = None) -> bytes:
+    """``encode(PlantState(...))``, the same bytes, by the same route as :func:`encode_command`."""
+    d = {"schema_version": PROTOCOL_VERSION, "kind": "plant_state", "loop_id": loop_id, "seq": seq, "k": k,
+         "t": t, "x_p": x_p, "u_held": u_held}
+    if auth is not None:
+        d["auth"] = auth
+    if realtime is not None:
+        d["realtime"] = realtime
+    if not _fast_state(d):
+        from .messages import PlantState
+
+        return encode(PlantState(loop_id=loop_id, seq=seq, k=k, t=t, x_p=x_p, u_held=u_held, auth=auth,
+                                 realtime=realtime), revalidate=False)
+    return msgpack.packb(d, use_bin_type=True)
 
 
 def _is_identifier(value: str) -> bool:

@@ -479,3 +479,32 @@ def test_fast_path_for_states_and_commands_agrees_with_pydantic(monkeypatch):
             fast_taken += fast[0] == "ok" and hot[var.get("kind", cls.model_fields["kind"].default)](var) \
                 if isinstance(var.get("kind"), str) and var.get("kind") in hot else 0
         assert fast_taken >= 5        # the fast path did run, on the valid variants
+
+
+def test_loop_encoders_and_constructor_agree_with_the_models():
+    """encode_command / encode_state give the bytes of encode(Command(...)) / encode(PlantState(...))
+    and refuse what the models refuse; decode's constructor builds what model_construct builds."""
+    import pydantic
+
+    from protocol import Command, PlantState, codec
+
+    for auth in (None, "ab" * 16):
+        for u in ([0.1], [0.1, -2.5]):
+            assert codec.encode_command("L-1", 3, 4, u, auth) == encode(Command(loop_id="L-1", seq=3, k=4, u=u,
+                                                                                auth=auth))
+        for u_held in (None, [0.0]):
+            for realtime in (None, True, False):
+                want = encode(PlantState(loop_id="L-1", seq=3, k=4, t=1.2, x_p=[0.1, -0.2], u_held=u_held, auth=auth,
+                                         realtime=realtime))
+                got = codec.encode_state("L-1", 3, 4, 1.2, [0.1, -0.2], u_held, auth, realtime)
+                assert got == want
+                a, b = decode(got, PlantState), PlantState.model_construct(**msgpack.unpackb(got))
+                assert a == b and list(a.__dict__) == list(b.__dict__) and a.model_fields_set == b.model_fields_set
+                assert encode(a) == encode(b) == want
+    for bad in ([math.nan], [], [0.0] * 51):      # the model's error, nothing sent
+        with pytest.raises(pydantic.ValidationError):
+            codec.encode_command("L-1", 3, 4, bad, None)
+    # off the fast path (an int), the model decides, as encode(Command(...)) would
+    assert codec.encode_command("L-1", 3, 4, [1], None) == encode(Command(loop_id="L-1", seq=3, k=4, u=[1]))
+    with pytest.raises(pydantic.ValidationError):
+        codec.encode_state("L 1", 3, 4, 1.2, [0.1], None, None)

@@ -560,3 +560,99 @@ def test_contract_monitor_unit():
     assert not mon.update(0, np.zeros(2), np.zeros(1), np.array([0.1, -0.2]))
     assert mon.update(1, np.zeros(2), np.zeros(1), np.array([0.1001, 0.0]))
     assert mon.breaches == 1 and mon.first_breach_k == 1
+
+
+def test_lockstep_loop_stepped_in_the_callback_keeps_every_rule():
+    """ZenohBench.run_lockstep (what drive uses on a lockstep bench) computes each command in the
+    state callback: against a fake bench, forged and replayed states are dropped and counted, a
+    genuine state that skips an instant stops the run (BenchProtocolError), silence is
+    ActuatorUnavailable, an error of the step is raised in the waiting thread, and a full run
+    gives one command per instant with strictly increasing sequence numbers."""
+    import zenoh
+
+    from controller_node.loop import Observation
+    from protocol.session import make_config
+
+    port = free_port()
+    key = new_session_key()
+    fake = zenoh.open(make_config(None, [f"tcp/127.0.0.1:{port}"], None))
+    ctl = zenoh_session(port)
+    pub = fake.declare_publisher(KEYS.plant_state, congestion_control=zenoh.CongestionControl.BLOCK)
+    plan = {"mode": "ok", "seq": 100}
+    commands = []
+
+    def state(k, key_=key, seq=None):
+        plan["seq"] += 1
+        m = {"loop_id": "L", "seq": plan["seq"] if seq is None else seq, "k": k, "t": 0.1 * k, "x_p": [0.0, 0.0],
+             "u_held": [0.0]}
+        m["auth"] = state_tag(key_, m["loop_id"], m["seq"], m["k"], m["t"], m["x_p"], m["u_held"])
+        return encode(PlantState(**m))
+
+    def on_reset(q):
+        with q:
+            plan["seq"] = 100
+            q.reply(q.key_expr, encode(PlantState(loop_id="L", seq=100, k=0, t=0.0, x_p=[0.0, 0.0], realtime=False,
+                                                  auth=state_tag(key, "L", 100, 0, 0.0, [0.0, 0.0], None))))
+
+    def on_command(sample):
+        cmd = decode(sample.payload.to_bytes(), Command)
+        assert tag_ok(command_tag(key, cmd.loop_id, cmd.seq, cmd.k, cmd.u), cmd.auth)
+        commands.append((cmd.seq, cmd.k))
+        mode = plan["mode"]
+        if mode == "silent" and cmd.k >= 2:
+            return
+        if mode == "noise":                        # forged, another loop's and a replay first
+            pub.put(state(cmd.k + 1, new_session_key()))
+            pub.put(encode(PlantState(loop_id="L", seq=999, k=cmd.k + 1, t=0.0, x_p=[9.0, 9.0])))
+            pub.put(state(cmd.k, seq=100))
+        pub.put(state(cmd.k + (2 if mode == "skip" and cmd.k == 3 else 1)))
+
+    qbl = fake.declare_queryable(KEYS.bench_reset, on_reset)
+    csub = fake.declare_subscriber(KEYS.command, on_command)
+    zb = ZenohBench(ctl, KEYS, timeout=1)
+    zb.bind("controller", key)
+    time.sleep(1.0)
+
+    def run(steps, fail_at=None):
+        seen = []
+
+        def handler(obs: Observation):
+            seen.append(obs.k)
+            if obs.k == fail_at:
+                raise ValueError("plant state must be 2 finite numbers")
+            return None if obs.k >= steps else np.array([0.0])
+
+        first = zb.reset("L")
+        zb.run_lockstep("L", Observation(first.k, first.as_array(), None), handler)
+        return seen
+
+    try:
+        for mode in ("ok", "noise"):
+            plan["mode"] = mode
+            commands.clear()
+            forged0 = zb.forged
+            assert run(8) == list(range(9))
+            time.sleep(0.1)
+            assert [k for _, k in commands] == list(range(8))
+            assert all(b[0] > a[0] for a, b in zip(commands, commands[1:]))
+            if mode == "noise":
+                assert zb.forged - forged0 >= 16 and zb.dropped >= 8
+        plan["mode"] = "skip"
+        with pytest.raises(BenchProtocolError, match="k = 5"):
+            run(8)
+        plan["mode"] = "silent"
+        t0 = time.monotonic()
+        with pytest.raises(ActuatorUnavailable, match="after k = 2"):
+            run(8)
+        assert time.monotonic() - t0 < 5
+        plan["mode"] = "ok"
+        with pytest.raises(ValueError, match="finite"):
+            run(8, fail_at=4)
+        assert run(3) == [0, 1, 2, 3]                 # and the bench is usable again
+    finally:
+        zb.close()
+        csub.undeclare()
+        qbl.undeclare()
+        pub.undeclare()
+        ctl.close()
+        fake.close()

@@ -1,0 +1,234 @@
+"""Loop latency beside Zenoh's own floor, in one run (`make bench`, section ``latency``).
+
+    python benchmarks/bench_latency.py [--rounds 10] [--pings 200] [--rt-steps 12]
+
+* floor: a raw pub/sub ping-pong between two Python processes, set up as the nodes are (peer
+  mode, explicit 127.0.0.1 endpoints, multicast scouting off, express publishers with
+  congestion control DROP). The echo process republishes each ping from its subscriber
+  callback; this process sends the next ping from its pong callback and times each round trip.
+  A payload of about the size of a plant state.
+* lockstep loop: the vehicle case's 0.3 degree contract, one loop of 34 steps per round; the bench
+  times each step from the state it publishes to the command it receives
+  (BenchReport.latency_median / latency_p99; the median over the loops of each). Target: median
+  at most 2x the floor. The rounds interleave the ping-pongs and the loops (all processes stay
+  up), so that they see the same machine state. Also printed: the same ping-pong with a hand-off to each side's main
+  thread (a queue), the way the loop ran before it stepped in the subscriber callback.
+* real-time loop: the same contract on a ``--realtime`` bench (T_s = 0.3 s on the wall clock),
+  ``--rt-steps`` steps; its deadline misses (BenchReport.deadline_misses) and missing commands.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from casestudy.demo import free_port, start_actuator, stop  # noqa: E402
+from protocol.session import make_config, open_session  # noqa: E402
+
+ECHO = r'''
+import queue, sys, threading
+sys.path.insert(0, sys.argv[2])
+import zenoh
+from protocol.session import make_config, open_session
+s = open_session(make_config(None, [f"tcp/127.0.0.1:{sys.argv[1]}"], []))
+pub = s.declare_publisher(sys.argv[4] + "/pong", congestion_control=zenoh.CongestionControl.DROP, express=True)
+if sys.argv[3] == "callback":      # echo from the subscriber callback
+    sub = s.declare_subscriber(sys.argv[4] + "/ping", lambda sample: pub.put(sample.payload.to_bytes()))
+else:                              # hand each ping to the main thread, which echoes it
+    q = queue.SimpleQueue()
+    sub = s.declare_subscriber(sys.argv[4] + "/ping", lambda sample: q.put(sample.payload.to_bytes()))
+    def echo():
+        while True:
+            pub.put(q.get())
+    threading.Thread(target=echo, daemon=True).start()
+print("serving", flush=True)
+sys.stdin.read()
+'''
+
+PAYLOAD = bytes(220)          # about a plant state of the vehicle case with its tag
+
+
+class PingPong:
+    """The raw ping-pong against one echo process. ``mode`` "callback": each side answers from its
+    subscriber callback (Zenoh and Python's callback, nothing else); "main": each side hands the
+    message from the callback to its main thread (a queue), which publishes."""
+
+    def __init__(self, mode: str, key: str):
+        import queue
+
+        import zenoh
+
+        self.mode, self.key = mode, key
+        port = free_port()
+        self.echo = subprocess.Popen([sys.executable, "-c", ECHO, str(port), str(ROOT), mode, key],
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        assert "serving" in self.echo.stdout.readline()
+        self.s = open_session(make_config(None, ["tcp/127.0.0.1:0"], [f"tcp/127.0.0.1:{port}"]))
+        self.pub = self.s.declare_publisher(f"{key}/ping", congestion_control=zenoh.CongestionControl.DROP,
+                                            express=True)
+        self.q = queue.SimpleQueue()
+        self._on = None
+        self.sub = self.s.declare_subscriber(f"{key}/pong", self._pong)
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:                  # until the two peers see each other
+            self.pub.put(PAYLOAD)
+            try:
+                self.q.get(timeout=0.05)
+                break
+            except queue.Empty:
+                pass
+        time.sleep(0.1)
+        while not self.q.empty():
+            self.q.get()
+        self.measure(50)                                    # warm up
+
+    def _pong(self, sample) -> None:
+        on = self._on
+        if on is not None:
+            on(sample)
+        else:
+            self.q.put(sample.payload.to_bytes())
+
+    def measure(self, n: int) -> list[float]:
+        """``n`` round trips, in seconds."""
+        times: list[float] = []
+        if self.mode == "main":
+            for _ in range(n):
+                t = time.perf_counter()
+                self.pub.put(PAYLOAD)
+                self.q.get(timeout=5)
+                times.append(time.perf_counter() - t)
+            return times
+        done = threading.Event()
+        sent = [0.0]
+
+        def on_pong(sample):
+            times.append(time.perf_counter() - sent[0])
+            if len(times) >= n:
+                self._on = None
+                done.set()
+                return
+            sent[0] = time.perf_counter()
+            self.pub.put(PAYLOAD)
+
+        self._on = on_pong
+        sent[0] = time.perf_counter()
+        self.pub.put(PAYLOAD)
+        if not done.wait(30):
+            raise RuntimeError("ping-pong stalled (a ping or pong was lost)")
+        return times
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        self.s.close()
+        self.echo.stdin.close()
+        try:
+            self.echo.wait(10)
+        except subprocess.TimeoutExpired:
+            self.echo.kill()
+            self.echo.wait(5)
+
+
+class Loops:
+    """An actuator node (lockstep or real time) with the vehicle case's 0.3 degree contract
+    agreed; :meth:`run` runs closed loops and returns the bench's reports."""
+
+    def __init__(self, realtime: bool):
+        from controller_node.mpc import MPC
+        from controller_node.negotiation import negotiate
+        from controller_node.plant import load_case
+        from controller_node.remote import ZenohActuatorPort, ZenohBench
+        from protocol import Keys
+        from protocol.session import wait_for_liveliness
+
+        cases = ROOT / "cases"
+        self.case = case = load_case(cases / "vehicle_steering.toml")
+        keys = Keys()
+        port = free_port()
+        self.act = start_actuator(port, cases / "steering_actuator.toml", cases / "vehicle_steering.toml",
+                                  extra=["--realtime"] if realtime else ())
+        self.s = open_session(make_config(None, ["tcp/127.0.0.1:0"], [f"tcp/127.0.0.1:{port}"]))
+        assert wait_for_liveliness(self.s, keys.liveliness, 10)
+        self.model = case.plant.sampled(case.ts).incremental()
+        p = ZenohActuatorPort(self.s, keys, timeout=5)
+        self.neg = negotiate(p, self.model, case.y_max, case.u_max, case.du_max_list[2])
+        p.accept(self.neg.contract)
+        self.mpc = MPC(self.neg.constraints, self.neg.rci.C, case.Q, case.R, case.horizon)
+        self.bench = ZenohBench(self.s, keys, timeout=5)
+        self.bench.bind(p.controller_id, p.session_key)
+        self.n = 0
+
+    def run(self, loops: int, steps: int) -> list:
+        from controller_node.loop import ControlLoop, drive
+
+        case, c, reports = self.case, self.neg.contract, []
+        for _ in range(loops):
+            loop = ControlLoop(self.mpc, self.model, case.reference, case.ref_index, c.u_lo, c.u_hi, case.ts)
+            loop_id = f"lat-{self.n}"
+            self.n += 1
+            drive(loop, self.bench, loop_id, steps)
+            reports.append(self.bench.report(loop_id))
+        return reports
+
+    def close(self) -> None:
+        self.bench.close()
+        self.s.close()
+        stop(self.act)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rounds", type=int, default=10, help="rounds of: pings of each kind, then one loop")
+    ap.add_argument("--pings", type=int, default=200, help="round trips of each ping-pong per round")
+    ap.add_argument("--rt-steps", type=int, default=12)
+    args = ap.parse_args(argv)
+    floor, handed, reps = [], [], []
+    pp = [PingPong("callback", "latency/a"), PingPong("main", "latency/b")]
+    loops = Loops(realtime=False)
+    try:
+        for _ in range(args.rounds):          # interleaved, so that all three see the same machine state
+            floor += pp[0].measure(args.pings)
+            handed += pp[1].measure(args.pings)
+            reps += loops.run(1, 34)
+    finally:
+        loops.close()
+        for p in pp:
+            p.close()
+    f_med, f_p99 = statistics.median(floor), float(np.percentile(floor, 99))
+    h_med, h_p99 = statistics.median(handed), float(np.percentile(handed, 99))
+    l_med = statistics.median(r.latency_median for r in reps)
+    l_p99 = statistics.median(r.latency_p99 for r in reps)
+    print(f"Loop latency beside Zenoh's floor, one run, {args.rounds} interleaved rounds "
+          "(target: lockstep median <= 2x the floor)")
+    print(f"  {'':66} {'median':>8} {'p99':>8}")
+    rows = [(f"raw pub/sub ping-pong, callback to callback (floor, {len(floor)} trips)", f_med, f_p99),
+            (f"raw pub/sub ping-pong, via each side's main thread ({len(handed)} trips)", h_med, h_p99),
+            (f"lockstep loop, state published -> command received ({len(reps)} x 34)", l_med, l_p99)]
+    for label, med, p99 in rows:
+        print(f"  {label:66} {med * 1e6:6.0f}us {p99 * 1e6:6.0f}us")
+    print(f"  lockstep / floor: median {l_med / f_med:.2f}x, p99 {l_p99 / f_p99:.2f}x;   "
+          f"lockstep / main-thread ping-pong: median {l_med / h_med:.2f}x, p99 {l_p99 / h_p99:.2f}x")
+    print("  (loop: the median over the loops of each loop's median and of each loop's p99)")
+    rt = Loops(realtime=True)
+    try:
+        r = rt.run(1, args.rt_steps)[0]
+    finally:
+        rt.close()
+    print(f"  real-time loop (vehicle case, 0.3 degree contract, T_s = 0.3 s on the wall clock, {r.steps} steps): "
+          f"{r.deadline_misses} deadline misses, {r.missing_commands} missing commands; "
+          f"latency median {r.latency_median * 1e6:.0f} us, p99 {r.latency_p99 * 1e6:.0f} us")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
