@@ -19,18 +19,19 @@ import zenoh
 from protocol import (
     MAX_PAYLOAD_BYTES, BenchReport, Command, ErrorCode, LoopStart, PlantState, ProtocolError, decode,
 )
-from protocol.auth import command_tag, request_tag, tag_ok
+from protocol.auth import command_tag, new_session_key, request_tag, tag_ok
 from protocol.codec import encode_state
 from protocol.tap import tap
 
 from .bench_loop import BenchLoop, Session
 
-__all__ = ["BenchQueryables", "LOOPS_KEPT", "LOOP_IDLE_SECONDS"]
+__all__ = ["BenchQueryables", "LOOPS_KEPT", "LOOP_IDLE_SECONDS", "SESSIONS_KEPT"]
 
 log = logging.getLogger("actuator_node")
 
 LOOPS_KEPT = 16                # loops whose reports can still be asked for
 LOOP_IDLE_SECONDS = 60.0       # a loop without a command of its owner for this long no longer blocks the bench
+SESSIONS_KEPT = 64             # contract sessions held (an idle one goes first)
 
 
 class BenchQueryables:
@@ -56,6 +57,30 @@ class BenchQueryables:
         controller is lost, or its owner has not commanded it for LOOP_IDLE_SECONDS."""
         return (loop is not None and not loop.ended and not loop.controller_lost
                 and time.monotonic() - loop.last_activity < LOOP_IDLE_SECONDS)
+
+    def _refuse_if_running(self, owner: str, old: Session | None) -> None:
+        """CONFLICT for a new contract of controller ``owner`` while its loop (of session ``old``)
+        runs on the bench: no peer can swap the contract under a running loop."""
+        if old is not None and self._running(old.loop):
+            self.counters["conflicts"] += 1
+            raise ProtocolError(ErrorCode.CONFLICT, f"controller {owner!r} has loop {old.loop.loop_id!r} running "
+                                "on the bench; its contract cannot change until the loop's report is asked for")
+
+    def _open_session(self, owner: str, terms: dict, contract_id: str, old: Session | None) -> Session:
+        """(Under the lock.) Open ``owner``'s session on an accepted contract, replacing ``old``
+        (whose loop is then over); keep at most SESSIONS_KEPT, the oldest without a running loop
+        go first."""
+        sess = Session(owner, terms, contract_id, new_session_key())
+        if old is not None and old.loop is not None:
+            old.loop.ended = True
+        self._sessions[owner] = sess
+        self._sessions.move_to_end(owner)
+        for cid in list(self._sessions):
+            if len(self._sessions) <= SESSIONS_KEPT:
+                break
+            if not self._running(self._sessions[cid].loop):
+                del self._sessions[cid]
+        return sess
 
     def _session_for(self, start: LoopStart, purpose: str) -> Session:
         sess = self._sessions.get(start.owner)

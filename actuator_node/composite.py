@@ -32,7 +32,6 @@ import numpy as np
 import zenoh
 
 from protocol import ContractAck, ErrorCode, Keys, ProtocolError, content_hash, decode, encode
-from protocol.auth import new_session_key
 from protocol.composition import Composition, CompositeAcceptance
 from protocol.config import ConfigError
 from protocol.messages import DEFAULT_CONTROLLER_ID, ContractQuery
@@ -46,8 +45,6 @@ from .plumbing import QueryPlumbing, serve_until_stopped
 __all__ = ["compose_actuators", "CompositeBench", "bench_main"]
 
 log = logging.getLogger("actuator_node")
-
-SESSIONS_KEPT = 64
 
 
 def compose_actuators(composition: Composition, models: dict[str, ActuatorModel]) -> ActuatorModel:
@@ -176,20 +173,8 @@ class CompositeBench(QueryPlumbing, BenchQueryables):
         terms = {"du_max": du.tolist(), "ts": ts, "W_x": W_x.tolist(), "W_u": W_u.tolist()}
         with self._lock:
             old = self._sessions.get(owner)
-            if old is not None and self._running(old.loop):
-                self.counters["conflicts"] += 1
-                raise ProtocolError(ErrorCode.CONFLICT, f"controller {owner!r} has loop {old.loop.loop_id!r} running "
-                                    "on the bench; its contract cannot change until the loop's report is asked for")
-            sess = Session(owner, terms, cid, new_session_key())
-            if old is not None and old.loop is not None:
-                old.loop.ended = True
-            self._sessions[owner] = sess
-            self._sessions.move_to_end(owner)
-            for c in list(self._sessions):
-                if len(self._sessions) <= SESSIONS_KEPT:
-                    break
-                if not self._running(self._sessions[c].loop):
-                    del self._sessions[c]
+            self._refuse_if_running(owner, old)
+            sess = self._open_session(owner, terms, cid, old)
         self._event(f"composite contract {cid[:12]} with {owner}: du_max {terms['du_max']} "
                     f"({', '.join(p.supplier_id for p in acc.parts)})")
         return ContractAck(contract_id=cid, accepted=True, message="composite contract agreed", session_key=sess.key)

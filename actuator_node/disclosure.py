@@ -118,6 +118,10 @@ class Disclosure:
         d = self.round_digits
         return values if d is None else [round_up(v, d) for v in values]
 
+    def rows(self, rows: list[list[float]]) -> list[list[float]]:
+        """:meth:`bounds` of every row (one row per inter-sample cell, or per step after a switch)."""
+        return rows if self.round_digits is None else [self.bounds(r) for r in rows]
+
     def horizon(self, T: int) -> int:
         """The truncation horizon as declared: the next power of two when rounding."""
         return T if self.round_digits is None or T <= 1 else 1 << (T - 1).bit_length()

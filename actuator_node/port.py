@@ -90,9 +90,8 @@ class LocalActuatorPort:
             wx, wu = intersample_bounds(intersample_gains(self._model, A_p, B_p, ts, intersample), e.du_max)
             if d.round_digits is None:
                 return IntersampleErrorSets(e.W_x, e.W_u, wx, wu, e.W_x_paper)
-            up = lambda M: np.array([d.bounds(row) for row in M.tolist()])   # noqa: E731
             return IntersampleErrorSets(np.array(d.bounds(e.W_x.tolist())), np.array(d.bounds(e.W_u.tolist())),
-                                        up(wx), up(wu))
+                                        np.array(d.rows(wx.tolist())), np.array(d.rows(wu.tolist())))
         if d.round_digits is None:
             return e
         return DeclaredErrorSets(np.array(d.bounds(e.W_x.tolist())), np.array(d.bounds(e.W_u.tolist())))
@@ -111,6 +110,6 @@ class LocalActuatorPort:
         sb = switch_bounds(self._model, A_p, B_p, ts, du_from, du_to, steps)
         if d.round_digits is None:
             return sb
-        up = lambda M: np.array([d.bounds(row) for row in np.atleast_2d(M).tolist()])   # noqa: E731
-        return SwitchBounds(sb.du_from, sb.du_to, up(sb.W_x), up(sb.W_u), up(sb.W_x_to)[0], up(sb.W_u_to)[0])
+        return SwitchBounds(sb.du_from, sb.du_to, np.array(d.rows(sb.W_x.tolist())), np.array(d.rows(sb.W_u.tolist())),
+                            np.array(d.bounds(sb.W_x_to.tolist())), np.array(d.bounds(sb.W_u_to.tolist())))
 

@@ -54,7 +54,7 @@ from protocol import (
     ActuatorDeclaration, ContractAck, ContractAcceptance, ErrorCode, ErrorSetReply, ErrorSetRequest, Keys,
     ProtocolError, decode, encode,
 )
-from protocol.auth import issuer_tag, new_session_key, tag_ok
+from protocol.auth import issuer_tag, tag_ok
 from protocol.config import ConfigError
 from protocol.contract_store import (
     CONTRACT_FILE, ContractMismatch, clean_temp, contract_file, fingerprint, load_contract, save_contract,
@@ -63,7 +63,7 @@ from protocol.messages import DEFAULT_CONTROLLER_ID, ContractQuery, Offer, Switc
 
 from .bench import BenchCase
 from .bench_loop import BenchLoop, Session
-from .bench_service import LOOP_IDLE_SECONDS, LOOPS_KEPT, BenchQueryables  # noqa: F401 (re-exported)
+from .bench_service import LOOP_IDLE_SECONDS, LOOPS_KEPT, SESSIONS_KEPT, BenchQueryables  # noqa: F401 (re-exported)
 from .disclosure import Disclosure
 from .error_sets import MAX_HORIZON, ROUNDOFF_INFLATION, TAIL_ABS_TOL, TAIL_REL_TOL, check_request, error_gains
 from .intersample import intersample_bounds, intersample_gains
@@ -80,7 +80,6 @@ GAINS_BYTES = 4 << 20          # computed gains and cached refusals, by (A_p, B_
 QUEUE_PER_CLIENT = 4           # error-set requests waiting, per requester
 QUEUE_ITEMS = 64               # ... and in total
 QUEUE_BYTES = 4 << 20          # ... in bytes (payloads)
-SESSIONS_KEPT = 64             # contract sessions held (an idle one goes first)
 
 
 def _channel_key(req: ErrorSetRequest) -> bytes:
@@ -168,31 +167,44 @@ class ActuatorService(QueryPlumbing, BenchQueryables):
         return ActuatorDeclaration(actuator_id=self.keys.actuator_id, n_inputs=m.m, u_min=lo, u_max=hi,
                                    dc_gain=gain, menu=menu)
 
-    def _on_error_sets_query(self, query) -> None:
-        """Zenoh's thread: size check and decoding (bounded by the payload limit); a request whose
-        answer or refusal is cached is answered here at once (a lookup and a few products); any
-        other goes to the worker through the fair queue, or is answered BUSY at once."""
+    def _take_in(self, query, parse):
+        """Zenoh's thread: size check and decoding (bounded by the payload limit) of a request for
+        the worker. Returns (payload, ``parse(payload)``), or None when the query is already dropped
+        or refused (the typed refusal of the ProtocolError ``parse`` raised)."""
         if self._too_large(query):
             query.drop()
-            return
+            return None
         data = _payload(query)
         try:
-            req, key = self._parse(data)
-        except ProtocolError as exc:        # the typed refusal of a malformed request
+            return data, parse(data)
+        except ProtocolError as exc:
             with query:
                 self.counters["requests"] += 1
                 self._reply_err(query, exc.code, exc.message, exc.request_id)
+            return None
+
+    def _offer(self, query, req, handler, data: bytes, what: str) -> None:
+        """Queue ``handler`` for the worker (fair per requester), or answer BUSY at once."""
+        if not self._work.offer(client_of(req.request_id), (query, handler), len(data) + 1024):
+            with query:
+                self.counters["busy"] += 1
+                self._reply_err(query, ErrorCode.BUSY, f"the actuator is busy (too many {what} waiting); "
+                                "retry after a short backoff", req.request_id)
+
+    def _on_error_sets_query(self, query) -> None:
+        """A request whose answer or refusal is cached is answered on Zenoh's thread at once (a
+        lookup and a few products); any other goes to the worker through the fair queue, or is
+        answered BUSY at once."""
+        taken = self._take_in(query, self._parse)
+        if taken is None:
             return
+        data, (req, key) = taken
         g = self._gains.get(key)
         if g is not None:
             with query:
                 self._answer(query, lambda _: self._error_sets(req, key, g), data)
             return
-        if not self._work.offer(client_of(req.request_id), (query, req, key), len(data) + 1024):
-            with query:
-                self.counters["busy"] += 1
-                self._reply_err(query, ErrorCode.BUSY, "the actuator is busy (too many error-set requests waiting); "
-                                "retry after a short backoff", req.request_id)
+        self._offer(query, req, lambda _: self._error_sets(req, key), data, "error-set requests")
 
     def _serve_error_sets(self) -> None:
         """The worker: one request at a time, round robin over requesters."""
@@ -200,44 +212,34 @@ class ActuatorService(QueryPlumbing, BenchQueryables):
             item = self._work.take(timeout=0.5)
             if item is None:
                 continue
-            query, req, key = item
+            query, handler = item
             with query:
-                if isinstance(req, SwitchBoundsRequest):
-                    self._answer(query, lambda _: self._switch_bounds(req), b"")
-                else:
-                    self._answer(query, lambda _: self._error_sets(req, key), b"")
+                self._answer(query, handler, b"")
 
     def _on_switch_bounds_query(self, query) -> None:
         """Transition bounds after a switch between two contracts (issue 9): decoded and checked on
         Zenoh's thread, computed by the worker through the same fair queue as the error sets (the
         cost grows with the steps asked for, so it never runs on Zenoh's thread)."""
-        if self._too_large(query):
-            query.drop()
-            return
-        data = _payload(query)
-        try:
-            req = decode(data, SwitchBoundsRequest)
-            m = self.model.m
-            if len(req.du_to) != m:
-                raise ProtocolError(ErrorCode.BAD_DIMENSIONS, f"du_to has {len(req.du_to)} entries; this actuator "
-                                    f"has {m} input(s)", req.request_id)
-            if min(req.du_from + req.du_to) <= 0:
-                raise ProtocolError(ErrorCode.BAD_VALUE, "du_from, du_to: every entry must be > 0", req.request_id)
-            for name, du in (("du_from", req.du_from), ("du_to", req.du_to)):
-                if not self.disclosure.match(req.ts, du):
-                    raise ProtocolError(ErrorCode.BAD_VALUE, f"{name}: (ts, du) = ({req.ts:g}, {du}) is not on this "
-                                        "actuator's menu; its declaration lists the (ts, du_max) pairs it answers",
-                                        req.request_id)
-        except ProtocolError as exc:
-            with query:
-                self.counters["requests"] += 1
-                self._reply_err(query, exc.code, exc.message, exc.request_id)
-            return
-        if not self._work.offer(client_of(req.request_id), (query, req, None), len(data) + 1024):
-            with query:
-                self.counters["busy"] += 1
-                self._reply_err(query, ErrorCode.BUSY, "the actuator is busy (too many requests waiting); "
-                                "retry after a short backoff", req.request_id)
+        taken = self._take_in(query, self._parse_switch)
+        if taken is not None:
+            data, req = taken
+            self._offer(query, req, lambda _: self._switch_bounds(req), data, "requests")
+
+    def _parse_switch(self, payload: bytes) -> SwitchBoundsRequest:
+        """Decode and check a switch-bounds request (raises only ProtocolError, as :meth:`_parse`)."""
+        req = decode(payload, SwitchBoundsRequest)
+        m = self.model.m
+        if len(req.du_to) != m:
+            raise ProtocolError(ErrorCode.BAD_DIMENSIONS, f"du_to has {len(req.du_to)} entries; this actuator "
+                                f"has {m} input(s)", req.request_id)
+        if min(req.du_from + req.du_to) <= 0:
+            raise ProtocolError(ErrorCode.BAD_VALUE, "du_from, du_to: every entry must be > 0", req.request_id)
+        for name, du in (("du_from", req.du_from), ("du_to", req.du_to)):
+            if not self.disclosure.match(req.ts, du):
+                raise ProtocolError(ErrorCode.BAD_VALUE, f"{name}: (ts, du) = ({req.ts:g}, {du}) is not on this "
+                                    "actuator's menu; its declaration lists the (ts, du_max) pairs it answers",
+                                    req.request_id)
+        return req
 
     def _switch_bounds(self, req: SwitchBoundsRequest) -> SwitchBoundsReply:
         """W_x^(s), W_u^(s) (actuator_node.switching), rounded up under disclosure control."""
@@ -252,7 +254,7 @@ class ActuatorService(QueryPlumbing, BenchQueryables):
                                 req.request_id)
         d = self.disclosure
         if d.round_digits is not None:   # outward, like the error sets
-            W_x, W_u = [d.bounds(w) for w in W_x], [d.bounds(w) for w in W_u]
+            W_x, W_u = d.rows(W_x), d.rows(W_u)
             W_x_to, W_u_to = d.bounds(W_x_to), d.bounds(W_u_to)
         reply = SwitchBoundsReply(request_id=req.request_id, du_from=list(req.du_from), du_to=list(req.du_to),
                                   ts=req.ts, W_x=W_x, W_u=W_u, W_x_to=W_x_to, W_u_to=W_u_to)
@@ -340,7 +342,7 @@ class ActuatorService(QueryPlumbing, BenchQueryables):
                                 req.request_id)
         d = self.disclosure
         if d.round_digits is not None:   # outward, like the error sets
-            wx, wu = [d.bounds(r) for r in wx], [d.bounds(r) for r in wu]
+            wx, wu = d.rows(wx), d.rows(wu)
         return {"W_x_inter": wx, "W_u_inter": wu}
 
     def _on_contract(self, payload: bytes) -> ContractAck:
@@ -357,32 +359,16 @@ class ActuatorService(QueryPlumbing, BenchQueryables):
                 raise ProtocolError(ErrorCode.BAD_VALUE, f"unknown contract id {acc.contract_id[:16]}...: accept a "
                                     "reply of this actuator process as it was sent, with its issuer_tag (a reply of "
                                     "an earlier run, or with other sets, is not one: ask for the error sets again)")
-            if old is not None and self._running(old.loop):
-                self.counters["conflicts"] += 1
-                raise ProtocolError(ErrorCode.CONFLICT, f"controller {owner!r} has loop {old.loop.loop_id!r} running "
-                                    "on the bench; its contract cannot change until the loop's report is asked for")
+            self._refuse_if_running(owner, old)
             if not acc.accepted:
                 return ContractAck(contract_id=acc.contract_id, accepted=False, message="declined contract noted")
-            sess = Session(owner, terms, acc.contract_id, new_session_key())
-            if old is not None and old.loop is not None:
-                old.loop.ended = True
-            self._sessions[owner] = sess
-            self._sessions.move_to_end(owner)
-            self._evict_sessions()
+            sess = self._open_session(owner, terms, acc.contract_id, old)
         if self.state_dir:
             with self._persist_lock:
                 save_contract(self.state_dir, acc.contract_id, terms, self.fingerprint, contract_file(owner))
         self._event(f"contract {acc.contract_id[:12]} agreed with {owner}: du_max {terms['du_max']}, ts {acc.ts}")
         return ContractAck(contract_id=acc.contract_id, accepted=True, message="contract agreed",
                            session_key=sess.key)
-
-    def _evict_sessions(self) -> None:
-        """Keep at most SESSIONS_KEPT sessions: the oldest without a running loop go first."""
-        for cid in list(self._sessions):
-            if len(self._sessions) <= SESSIONS_KEPT:
-                break
-            if not self._running(self._sessions[cid].loop):
-                del self._sessions[cid]
 
     def _on_contract_current(self, payload: bytes) -> ContractAck:
         owner = decode(payload, ContractQuery).controller_id if payload else DEFAULT_CONTROLLER_ID
@@ -420,7 +406,7 @@ class ActuatorService(QueryPlumbing, BenchQueryables):
 
     def close(self) -> None:
         self._stop.set()
-        for q, _, _ in self._work.drain():   # (query, request, channel key)
+        for q, _ in self._work.drain():   # (query, handler)
             try:
                 with q:
                     self._reply_err(q, ErrorCode.BUSY, "the actuator is shutting down")

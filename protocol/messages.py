@@ -156,6 +156,17 @@ def _check_length(name: str, values: list, expected: int, what: str) -> None:
         )
 
 
+def _check_channel(A_p: list, B_p: list, m: int, what: str) -> None:
+    """The plant's input channel of a request: A_p square (n_p x n_p), B_p n_p x m (``what``
+    names where m comes from)."""
+    n_p = len(A_p)
+    for i, row in enumerate(A_p):
+        _check_length(f"A_p[{i}]", row, n_p, "A_p must be square")
+    _check_length("B_p", B_p, n_p, "rows of A_p")
+    for i, row in enumerate(B_p):
+        _check_length(f"B_p[{i}]", row, m, what)
+
+
 def _omit_none(data: dict, *names: str) -> dict:
     """Leave the optional fields ``names`` out of the wire form when they are None: a message that
     does not use them keeps the bytes (and the content hash) it had before they existed."""
@@ -310,12 +321,7 @@ class ErrorSetRequest(ProtocolMessage):
 
     @model_validator(mode="after")
     def _check(self) -> "ErrorSetRequest":
-        n_p, m = len(self.A_p), len(self.du_max)
-        for i, row in enumerate(self.A_p):
-            _check_length(f"A_p[{i}]", row, n_p, "A_p must be square")
-        _check_length("B_p", self.B_p, n_p, "rows of A_p")
-        for i, row in enumerate(self.B_p):
-            _check_length(f"B_p[{i}]", row, m, "entries of du_max")
+        _check_channel(self.A_p, self.B_p, len(self.du_max), "entries of du_max")
         return self
 
     @field_validator("intersample", mode="before")
@@ -568,13 +574,8 @@ class SwitchBoundsRequest(ProtocolMessage):
 
     @model_validator(mode="after")
     def _check(self) -> "SwitchBoundsRequest":
-        n_p, m = len(self.A_p), len(self.du_to)
-        _check_length("du_from", self.du_from, m, "entries of du_to")
-        for i, row in enumerate(self.A_p):
-            _check_length(f"A_p[{i}]", row, n_p, "A_p must be square")
-        _check_length("B_p", self.B_p, n_p, "rows of A_p")
-        for i, row in enumerate(self.B_p):
-            _check_length(f"B_p[{i}]", row, m, "entries of du_to")
+        _check_length("du_from", self.du_from, len(self.du_to), "entries of du_to")
+        _check_channel(self.A_p, self.B_p, len(self.du_to), "entries of du_to")
         return self
 
 
