@@ -229,9 +229,8 @@ def cmd_run(args) -> int:
     import time
     from pathlib import Path
 
-    from protocol import ErrorSetReply, Keys, content_hash
+    from protocol import ErrorSetReply, Keys
     from protocol.casefile import LimitCheck, read_case_file
-    from protocol.contract_store import save_contract
     from protocol.session import make_config, open_session, wait_for_liveliness
 
     from .case import from_case_file
@@ -369,11 +368,9 @@ def cmd_run(args) -> int:
                 model, neg = negotiate_design(case, port, du, design, decl)
                 ack = port.accept(neg.contract)
                 if args.state_dir and ack.accepted:
-                    rep = port.reply_for(neg.contract)
-                    save_contract(args.state_dir, content_hash(rep), rep.model_dump(mode="json"), fp)
-                    from .substitution import basis_for, save_basis
+                    from .substitution import store_agreed
 
-                    save_basis(args.state_dir, basis_for(neg.contract, content_hash(rep), decl.dc_gain, args.id), fp)
+                    store_agreed(args.state_dir, port.reply_for(neg.contract), neg.contract, decl.dc_gain, args.id, fp)
             if not ack.accepted:
                 raise RemoteError("REFUSED", ack.message)
             bench.bind(args.controller_id, port.session_key)

@@ -91,6 +91,11 @@ def _rows(model: IncrementalModel, limits: Limits):
     return Rc, Rd, np.concatenate([limits.h_y, limits.h_x])
 
 
+def _command_box(limits: Limits, x_lo, x_hi, du_max, n_p: int):
+    """A box of u(k) = v + Delta u: the box of v widened by du_max, and in U."""
+    return np.maximum(limits.u_lo, x_lo[n_p:] - du_max), np.minimum(limits.u_hi, x_hi[n_p:] + du_max)
+
+
 def _margins(A: np.ndarray, B: np.ndarray, Rc: np.ndarray, ts: float, grid: int, x_lo, x_hi, u_lo, u_hi):
     """mu_r = h^2/8 Lambda_r zeta (module docstring), for every row."""
     n = A.shape[0]
@@ -135,22 +140,18 @@ def intersample_rows(cs: ConstraintSet, W_x_inter, W_u_inter, x_lo, x_hi, grid: 
     if not (np.all(np.isfinite(wx)) and np.all(np.isfinite(wu))) or np.any(wx < 0) or np.any(wu < 0):
         raise ValueError("intersample bounds: half-widths must be finite and >= 0")
     Rc, Rd, b = _rows(model, limits)
-    u_lo, u_hi = limits.u_lo, limits.u_hi
     x_lo, x_hi = np.asarray(x_lo, float).reshape(n_p + m), np.asarray(x_hi, float).reshape(n_p + m)
-    # u(k) = v + Delta u: within the box of v widened by du_max, and in U
-    c_lo, c_hi = np.maximum(u_lo, x_lo[n_p:] - cs.du_max), np.minimum(u_hi, x_hi[n_p:] + cs.du_max)
+    c_lo, c_hi = _command_box(limits, x_lo, x_hi, cs.du_max, n_p)
     mu = _margins(A, B, Rc, ts, grid, x_lo[:n_p], x_hi[:n_p], c_lo, c_hi)
     # cell c = [tau_c, tau_{c+1}]: its rows hold at both ends with the cell's bounds; grid point j
     # belongs to cells j-1 and j, so it takes the larger tightening of the two
     t_cell = np.abs(Rc) @ wx.T + np.abs(Rd) @ wu.T                 # (rows, cells)
     t_pt = np.maximum(np.hstack([t_cell[:, :1], t_cell]), np.hstack([t_cell, t_cell[:, -1:]]))
     bt_pt = b[:, None] - t_pt - mu[:, None]                        # (rows, grid + 1)
-    wu_max = wu.max(axis=0)
     for up, dn in limits.y_pairs:
         if np.any(bt_pt[up] + bt_pt[dn] <= 0):
             raise NoRoomError("the inter-sample error bounds leave no room in the output constraints")
-    if np.any(u_lo + wu_max >= u_hi - wu_max):
-        raise NoRoomError("the inter-sample error bound W_u^inter leaves no room in the input range")
+    H_u, h_u = _input_rows(limits, n_p, wu.max(axis=0))    # NoRoomError if W_u^inter leaves no room in U
     # [e^{A tau_j}, Gamma(tau_j)] from one augmented exponential per grid step, powered up
     M = np.zeros((n_p + m, n_p + m))
     M[:n_p, :n_p], M[:n_p, n_p:] = A, B
@@ -166,7 +167,6 @@ def intersample_rows(cs: ConstraintSet, W_x_inter, W_u_inter, x_lo, x_hi, grid: 
             h.append(bt_pt[:, j])
             owner.append(np.arange(len(b)))
         P = F @ P
-    H_u, h_u = _input_rows(limits, n_p, wu_max)
     spec = IntersampleSpec(wx, wu, grid, mu, x_lo, x_hi)
     return np.vstack(H), np.concatenate(h), np.concatenate(owner), H_u, h_u, spec
 
@@ -214,8 +214,7 @@ def _choose_grid(cs: ConstraintSet, W_x_inter, W_u_inter, x_lo, x_hi):
     n_p = sp.n
     Rc, _, b = _rows(model, limits)
     x_lo, x_hi = np.asarray(x_lo, float), np.asarray(x_hi, float)
-    c_lo = np.maximum(limits.u_lo, x_lo[n_p:] - cs.du_max)
-    c_hi = np.minimum(limits.u_hi, x_hi[n_p:] + cs.du_max)
+    c_lo, c_hi = _command_box(limits, x_lo, x_hi, cs.du_max, n_p)
     mu1 = _margins(sp.A, sp.B, Rc, model.sampled.ts, 1, x_lo[:n_p], x_hi[:n_p], c_lo, c_hi)   # mu ~ 1/grid^2
     need = np.sqrt(np.max(mu1 / np.maximum(np.abs(b), 1e-300) / MU_SHARE)) if b.size else 1.0
     grids = [g for g in range(1, N_a + 1) if N_a % g == 0 and g >= min(MIN_GRID, N_a)]
@@ -248,7 +247,7 @@ def intersample_design(model: IncrementalModel, limits: Limits, du, W_x, W_u, W_
     The box of x for the margin mu is the C just computed (then the rows are checked over it, so
     the certificate is for that C); for the implicit method K's box, or the sampled design's C
     when K does not bound x, and the final C is checked to lie in it."""
-    from .constraints import Limits as _L
+    from .invariance import BudgetExceeded, RCIBudget, admissible_inputs, maximal_rci
 
     n = model.n       # the box is over x = (x_p, v)
     H_u, h_u = _input_rows(limits, model.sampled.plant.n, np.asarray(W_u_inter, float).max(axis=0))
@@ -258,8 +257,6 @@ def intersample_design(model: IncrementalModel, limits: Limits, du, W_x, W_u, W_
         return cs0, r0
     if getattr(r0, "method", "exact") == "exact":
         # the rows in K, when that C stays within a small exact budget (the least conservative)
-        from .invariance import BudgetExceeded, RCIBudget, RCIError, maximal_rci
-
         lo, hi = _padded(*_box(r0.C, n))
         grid, W_x_inter, W_u_inter = _choose_grid(cs0, W_x_inter, W_u_inter, lo, hi)
         try:
@@ -278,8 +275,6 @@ def intersample_design(model: IncrementalModel, limits: Limits, du, W_x, W_u, W_
             lo, hi = _padded(*_box(r.C, n))
             H, h, owner, _, _, spec = intersample_rows(cs0, W_x_inter, W_u_inter, lo, hi, grid, limits)
             cs = replace(cs, intersample=spec)
-            from .invariance import admissible_inputs
-
             L = admissible_inputs(cs, r.C)
             excess = L.support(H) - h
             scale = np.maximum(1.0, np.abs(h))
@@ -292,8 +287,8 @@ def intersample_design(model: IncrementalModel, limits: Limits, du, W_x, W_u, W_
             np.maximum.at(grow, owner, np.maximum(excess, 0.0))
             theta = theta + grow * 1.02 + (worst > -CERT_SLACK) * CERT_SLACK * 2 * np.maximum(
                 1.0, np.abs(np.concatenate([limits.h_y, limits.h_x])))
-            lim = _L(limits.H_y, limits.h_y - theta[:ny], limits.H_x, limits.h_x - theta[ny:],
-                     limits.u_lo, limits.u_hi, limits.y_pairs)
+            lim = Limits(limits.H_y, limits.h_y - theta[:ny], limits.H_x, limits.h_x - theta[ny:],
+                         limits.u_lo, limits.u_hi, limits.y_pairs)
             cs = _with_rows(constraint_set(model, lim, du, W_x, W_u), H_u, h_u)
             r = build_rci(cs)
             if r.empty:

@@ -238,14 +238,13 @@ def negotiate(
                                f"actuator declares [{decl.u_min.tolist()}, {decl.u_max.tolist()}]")
     lim = limits.with_input_range(u_lo, u_hi)
     on_round = on_round if on_round is not None else getattr(port, "on_round", None)
+    attempts: list[Attempt] = []
 
-    class _Attempts(list):
-        def append(self, att):
-            super().append(att)
-            if on_round is not None:
-                on_round(att)
+    def record(att: Attempt) -> None:
+        attempts.append(att)
+        if on_round is not None:
+            on_round(att)
 
-    attempts: list[Attempt] = _Attempts()
     best: tuple[Contract, ConstraintSet, RCIResult] | None = None
     e_dir = None
     if equilibria is not None:
@@ -268,10 +267,10 @@ def negotiate(
                 cs = constraint_set(model, lim, du, wx, wu)              # step 6
                 rci = build_rci(cs)
         except NoRoomError as exc:
-            attempts.append(Attempt(du, W_x, W_u, False, str(exc), 0, 0.0, 0.0))
+            record(Attempt(du, W_x, W_u, False, str(exc), 0, 0.0, 0.0))
             return None
         except RCIError as exc:   # unbounded, not certified, over budget: no contract from this round
-            attempts.append(Attempt(du, W_x, W_u, False, f"{exc.code}: {exc}", 0, 0.0, 0.0))
+            record(Attempt(du, W_x, W_u, False, f"{exc.code}: {exc}", 0, 0.0, 0.0))
             log.info("negotiation round %d: du_max %s: %s", len(attempts), np.array2string(du, precision=5), exc)
             if isinstance(exc, Unbounded):
                 raise NegotiationError(str(exc)) from None
@@ -292,7 +291,7 @@ def negotiate(
                           f"equilibria reach only [{-eq_neg:.4g}, {eq:.4g}], need [{lo:g}, {hi:g}]")
             else:
                 ok, reason = True, "C is non-empty"
-        attempts.append(Attempt(du, W_x, W_u, ok, reason, rci.C.n_rows, rci.seconds, eq))
+        record(Attempt(du, W_x, W_u, ok, reason, rci.C.n_rows, rci.seconds, eq))
         log.info("negotiation round %d: du_max %s -> W_x %s, W_u %s: %s", len(attempts),
                  np.array2string(du, precision=5), np.array2string(W_x, precision=4),
                  np.array2string(W_u, precision=4), reason)

@@ -127,6 +127,14 @@ class ActuatorWatch:
             pass
 
 
+def as_declaration(d: ActuatorDeclaration) -> Declaration:
+    """Algorithm 1's :class:`~controller_node.negotiation.Declaration` from a decoded declaration."""
+    # dc_gain: K_a = diag(dc_gain), already checked by decode (m nonzero finite floats); None = unit gain
+    menu = None if d.menu is None else tuple((o.ts, np.array(o.du_max, float)) for o in d.menu)
+    return Declaration(np.array(d.u_min, float), np.array(d.u_max, float),
+                       None if d.dc_gain is None else np.array(d.dc_gain, dtype=float), menu)
+
+
 class ZenohActuatorPort:
     """:class:`controller_node.negotiation.ActuatorPort` over Zenoh queries."""
 
@@ -142,11 +150,8 @@ class ZenohActuatorPort:
         self._rid = (uuid.uuid4().hex[:16], 0)   # request ids: a random prefix per port and a counter
 
     def declare(self) -> Declaration:
-        d = query(self.session, self.keys.declaration, None, ActuatorDeclaration, self.timeout, self.retries)
-        # dc_gain: K_a = diag(dc_gain), already checked by decode (m nonzero finite floats); None = unit gain
-        menu = None if d.menu is None else tuple((o.ts, np.array(o.du_max, float)) for o in d.menu)
-        return Declaration(np.array(d.u_min), np.array(d.u_max),
-                           None if d.dc_gain is None else np.array(d.dc_gain, dtype=float), menu)
+        return as_declaration(query(self.session, self.keys.declaration, None, ActuatorDeclaration, self.timeout,
+                                    self.retries))
 
     def error_sets(self, du_max, ts, A_p, B_p, intersample: int | None = None) -> ErrorSetAnswer:
         # Plain Python on the request path: it runs once per query on a cold cache, where each
@@ -321,17 +326,11 @@ class ZenohBench:
             if run is None or run.done.is_set():
                 self.dropped += 1
                 return
-            if st.loop_id != run.loop_id:
-                self.dropped += 1     # another loop's
-                return
-            if not self._genuine(st):
-                return
-            if st.seq <= self._last_state_seq or st.k <= run.k:
-                self.dropped += 1     # a replay of a genuine state
-                return
-            if st.k != run.k + 1:
-                run.error = BenchProtocolError(f"the lockstep bench sent k = {st.k} after the command for "
-                                               f"k = {run.k} (want {run.k + 1}); stopping the loop")
+            try:
+                if not self._fresh(st, run.loop_id, run.k):
+                    return
+            except BenchProtocolError as exc:
+                run.error = exc
                 run.done.set()
                 return
             self._last_state_seq = st.seq
@@ -407,6 +406,24 @@ class ZenohBench:
                                    "tag (not from the bench)")
         return ok
 
+    def _fresh(self, st: PlantState, loop_id: str, k: int) -> bool:
+        """The rules a plant state passes before the loop acts on it (after the command for
+        ``k``): this loop's, genuine, not a replay nor (real time) one already passed; False if it
+        is dropped (counted). In lockstep a genuine state for another instant than k + 1 raises
+        :class:`BenchProtocolError`."""
+        if st.loop_id != loop_id:
+            self.dropped += 1     # another loop's
+            return False
+        if not self._genuine(st):
+            return False
+        if st.seq <= self._last_state_seq or st.k <= k:
+            self.dropped += 1     # a replay of a genuine state, or (real time) one we already passed
+            return False
+        if not self.realtime and st.k != k + 1:
+            raise BenchProtocolError(f"the lockstep bench sent k = {st.k} after the command for k = {k} "
+                                     f"(want {k + 1}); stopping the loop")
+        return True
+
     def _check_alive(self) -> None:
         if self.watch is not None and self.watch.lost.is_set():
             raise ActuatorLost("the actuator's liveliness token went away during the closed loop")
@@ -457,17 +474,8 @@ class ZenohBench:
                 st = self._states.get(timeout=min(remaining, 0.05) if newest is None else 0.0005)
             except queue.Empty:
                 continue
-            if st.loop_id != loop_id:
-                self.dropped += 1     # another loop's
+            if not self._fresh(st, loop_id, k):
                 continue
-            if not self._genuine(st):
-                continue
-            if st.seq <= self._last_state_seq or st.k <= k:
-                self.dropped += 1     # a replay of a genuine state, or (real time) one we already passed
-                continue
-            if not self.realtime and st.k != k + 1:
-                raise BenchProtocolError(f"the lockstep bench sent k = {st.k} after the command for k = {k} "
-                                         f"(want {k + 1}); stopping the loop")
             if newest is not None:
                 self.dropped += 1     # superseded by a newer state: compute on the newest only
             newest = st

@@ -17,6 +17,8 @@ plane (equilibrium of the first reference, Delta u_1).
 from __future__ import annotations
 
 import json
+import math
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -52,6 +54,15 @@ def rai_section(L_A: np.ndarray, L_b: np.ndarray, e_dir: np.ndarray, n: int) -> 
     return V[order]
 
 
+def c_section(neg, model, e_dir: np.ndarray) -> np.ndarray:
+    """The section figure's vertices of the contract's C_Delta_u along the equilibrium direction
+    ``e_dir`` (:func:`rai_section`; an explicit C only). Shared with the live view."""
+    from .invariance import admissible_inputs
+
+    L = admissible_inputs(neg.constraints, neg.rci.C)
+    return rai_section(L.A, L.b, e_dir, model.n)
+
+
 def _by(names, values) -> dict:
     return {str(k): float(v) for k, v in zip(names, np.asarray(values, float).ravel())}
 
@@ -77,8 +88,6 @@ def run_record(design: str, neg, mpc, loop, trace: dict, truth: dict, case, mpc_
     ``intersample_ratio_by_quantity`` (outputs, inputs, bounded states, general rows), and
     optionally ``names`` of those quantities.
     """
-    from .invariance import admissible_inputs
-
     c, rci, model = neg.contract, neg.rci, loop.model
     target = target if target is not None else loop.target
     P = case.plant
@@ -159,8 +168,7 @@ def run_record(design: str, neg, mpc, loop, trace: dict, truth: dict, case, mpc_
     e = _unit_dir(target)
     sec = np.zeros((0, 2))
     if e is not None and method != "implicit":
-        L = admissible_inputs(neg.constraints, rci.C)
-        sec = rai_section(L.A, L.b, e, model.n)
+        sec = c_section(neg, model, e)
     rec["rai_section"] = sec
     return rec
 
@@ -175,15 +183,17 @@ def controller_view(trace: dict, C_p: np.ndarray, D_p: np.ndarray) -> dict:
 
 
 def _jsonable(x):
+    """x as plain JSON values: arrays to lists, NaN and infinity to None (JSON has neither).
+    Shared by ``summary.json`` and the live view (:func:`controller_node.view.strict`)."""
     if isinstance(x, np.ndarray):
         return _jsonable(x.tolist())
-    if isinstance(x, (np.floating, np.integer)):
+    if isinstance(x, (np.floating, np.integer, np.bool_)):
         return _jsonable(x.item())
-    if isinstance(x, float) and not np.isfinite(x):
-        return None   # JSON has no infinity or NaN
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
     if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple, deque)):
         return [_jsonable(v) for v in x]
     return x
 

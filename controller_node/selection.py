@@ -231,12 +231,12 @@ def rank(cands: list[Candidate], weights=DEFAULT_WEIGHTS, setpoints: str = "reac
     vols = [c.metrics.get("volume") for c in ranked]
     times = [c.metrics.get("response_time") for c in ranked]
     dim = ranked[0].metrics.get("dimension", 1)
+    vmax = max((x for x in vols if x is not None), default=None)
+    tmin = min((x for x in times if x is not None), default=None)
     for c, v, t in zip(ranked, vols, times):
         crit["reachable"].append(float(np.mean([width(c, nm) / best_w[nm] if best_w[nm] > 0 else 0.0
                                                 for nm in names])) if names else 0.0)
-        vmax = max((x for x in vols if x is not None), default=None)
         crit["volume"].append(None if v is None or not vmax else float((v / vmax) ** (1.0 / dim)))
-        tmin = min((x for x in times if x is not None), default=None)
         # never reached: 0; reached by none (e.g. no common holdable step): the criterion is missing
         crit["response"].append(None if tmin is None else 0.0 if t is None else float(tmin / t))
     active = []
@@ -296,8 +296,8 @@ def _negotiate_one(session, case, prefix: str, aid: str, du_bar, timeout: float,
 
     from .design import model_for, negotiate_design, rci_for
     from .invariance import RCIError
-    from .negotiation import Declaration, NegotiationError, negotiate
-    from .remote import ActuatorUnavailable, RemoteError, ZenohActuatorPort, query
+    from .negotiation import NegotiationError, negotiate
+    from .remote import ActuatorUnavailable, RemoteError, ZenohActuatorPort, as_declaration, query
     from .target import TargetCalculator, TargetError
 
     c = Candidate(aid)
@@ -321,9 +321,7 @@ def _negotiate_one(session, case, prefix: str, aid: str, du_bar, timeout: float,
     why = match_declaration(case, aid, d, dc_gain)
     if why:
         return c.skip(why)
-    decl = Declaration(np.array(d.u_min, float), np.array(d.u_max, float),
-                       None if d.dc_gain is None else np.array(d.dc_gain, float),
-                       None if d.menu is None else tuple((o.ts, np.array(o.du_max, float)) for o in d.menu))
+    decl = as_declaration(d)
     port = ZenohActuatorPort(session, keys, timeout, retries=retries, controller_id=controller_id)
     t0 = time.perf_counter()
     try:

@@ -142,9 +142,7 @@ def _default_du(case) -> np.ndarray:
 
 
 def cmd_select(args) -> int:
-    from protocol import content_hash
     from protocol.casefile import read_case_file
-    from protocol.contract_store import save_contract
     from protocol.keys import Keys
     from protocol.session import make_config, open_session
 
@@ -222,14 +220,11 @@ def cmd_select(args) -> int:
         doc = selection_doc(res, case, args.prefix, args.controller_id, found)
         doc["seconds"] = time.perf_counter() - t0
         if args.state_dir and res.chosen is not None and res.chosen.accepted:
-            rep = res.chosen.port.reply_for(res.chosen.neg.contract)
-            fp = _channel_fingerprint(case)
-            save_contract(args.state_dir, content_hash(rep), rep.model_dump(mode="json"), fp)
-            from .substitution import basis_for, save_basis
+            from .substitution import store_agreed
 
             ch = res.chosen
-            save_basis(args.state_dir, basis_for(ch.neg.contract, content_hash(rep), ch.model.sampled.plant.input_gain,
-                                                 ch.actuator_id), fp)
+            store_agreed(args.state_dir, ch.port.reply_for(ch.neg.contract), ch.neg.contract,
+                         ch.model.sampled.plant.input_gain, ch.actuator_id, _channel_fingerprint(case))
             doc["state_dir"] = str(args.state_dir)
         (out / "selection.json").write_text(json.dumps(doc, indent=1))
         if not ids:

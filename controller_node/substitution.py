@@ -167,6 +167,18 @@ def save_basis(state_dir, basis: Basis, fingerprint: str):
     return save_contract(state_dir, basis.held, basis.doc(), fingerprint, BASIS_FILE)
 
 
+def store_agreed(state_dir, rep, contract, decl_dc_gain, actuator_id: str, fingerprint: str) -> str:
+    """Keep a freshly agreed contract in ``DIR``: the actuator's reply (``contract.json``) and the
+    terms C was designed for (``design.json``, :func:`basis_for`). Returns the contract id."""
+    from protocol import content_hash
+    from protocol.contract_store import save_contract
+
+    cid = content_hash(rep)
+    save_contract(state_dir, cid, rep.model_dump(mode="json"), fingerprint)
+    save_basis(state_dir, basis_for(contract, cid, decl_dc_gain, actuator_id), fingerprint)
+    return cid
+
+
 def basis_for(contract, contract_id: str, decl_dc_gain=None, actuator_id: str = "") -> Basis:
     """The basis of a freshly negotiated contract (:class:`controller_node.negotiation.Contract`)."""
     return Basis(contract.du_max, float(contract.ts), contract.W_x, contract.W_u, contract.u_lo, contract.u_hi,

@@ -40,10 +40,8 @@ import piqp
 from .case import CaseConfig
 from .constraints import constraint_set
 from .design import Design, build_controller, negotiate_design, rci_for
-from .invariance import _lift
 from .loop import ControlLoop, StepRecord
 from .negotiation import NegotiationError
-from .polytope import Box
 from .switching import transition_sets
 
 log = logging.getLogger("controller_node.switching")
@@ -155,11 +153,8 @@ def build_switching(case: CaseConfig, port, du_fast, du_slow, progress: bool = T
     fast = build_controller(case, model, neg_f, "robust")
     slow = build_controller(case, model, neg_d, "robust")
     C_D = rci_d.C
-    T = transition_sets(model, limits, du_s, Wx[:D], Wu[:D], C_D)
-    adm = []
-    for s in range(D):
-        cs = constraint_set(model, limits, du_s, Wx[s], Wu[s])
-        adm.append(_lift(cs, T[s + 1], Box.symmetric(Wx[s])))
+    adm: list = []      # the lifted (x, Delta u) rows of each T_s: the admissible steps at s
+    T = transition_sets(model, limits, du_s, Wx[:D], Wu[:D], C_D, lifted=adm)
     if T[0].is_empty():
         raise NegotiationError("switching: T_0 is empty: no state from which the switch to the far-reaching "
                                "contract is safe")
@@ -265,24 +260,28 @@ class SwitchingLoop:
         """One period: the command u(k) for the measured x_p(k) (see the module docstring)."""
         x_p = ControlLoop.measure(self, x_p, v_measured)
         x = np.concatenate([x_p, self.v])
-        r = np.atleast_1d(np.asarray(self.design.slow.loop.reference(k * self.ts), float))
-        if tuple(r.tolist()) != self._last_request:
+        d = self.design
+        r = np.atleast_1d(np.asarray(d.slow.loop.reference(k * self.ts), float))
+        key = tuple(r.tolist())
+        new_request = key != self._last_request
+        if new_request:
             self._still, self._y_start = 0, None
         self._decide(k, x, r)
         self._x_prev = x
-        inner = (self.design.fast if self.mode == "fast" else self.design.slow).loop
+        inner = (d.fast if self.mode == "fast" else d.slow).loop
         inner.v = self.v.copy()
         u = inner.step(k, x_p)
         rec = inner.records[-1]
         solved, in_C = rec.solved, rec.in_C
+        # (s is None outside a transition, in particular in F)
+        transition = self.s is not None and self.s < d.dwell
         if self.monitor is not None:
-            d = self.design
             self.monitor.W_x = (d.fast.negotiation.contract.W_x if self.mode == "fast" else
-                                d.W_x_seq[self.s] if self.s is not None and self.s < d.dwell else d.W_x_after)
-        if self.mode == "slow" and self.s is not None and self.s < self.design.dwell:
+                                d.W_x_seq[self.s] if transition else d.W_x_after)
+        if transition:
             # transition step s: the S-MPC's step projected onto the admissible steps of T_s
             s = self.s
-            in_C = self.design.T[s].contains(x, tol=1e-9)
+            in_C = d.T[s].contains(x, tol=1e-9)
             # (the S-MPC may be infeasible here, outside C_D: then the projection of Delta u = 0)
             du = self._proj[s](x, rec.du if rec.solved else np.zeros(self.model.m))
             solved = du is not None
@@ -294,8 +293,7 @@ class SwitchingLoop:
         self.infeasible_steps += int(not solved)
         self.left_C_steps += int(not in_C)
         inner.v = u.copy()
-        key = tuple(r.tolist())
-        if key != self._last_request:
+        if new_request:
             self._last_request = key
             tgt = self.target(r)
             if not tgt.reachable:
@@ -400,11 +398,9 @@ def run_switching(case: CaseConfig, port, bench, truth_of, name: str, progress: 
 
 def _signal(trace: dict, model, sig) -> np.ndarray:
     """The referenced signal over the run, from what the controller measured (x_p, v)."""
-    x = trace["x_p"]
-    if sig.kind == "state":
-        return x[:, sig.index]
-    sp = model.sampled.plant
-    return x @ sp.C[sig.index] + trace["v"] @ sp.D[sig.index]
+    from .target import signal_rows
+
+    return np.hstack([trace["x_p"], trace["v"]]) @ signal_rows(model, [sig])[0]
 
 
 def run_switching_zenoh(case: CaseConfig, port, bench, controller_id: str, quantity_names, events: list,

@@ -38,10 +38,13 @@ from .polytope import Box, Polytope
 __all__ = ["transition_sets"]
 
 
-def transition_sets(model: IncrementalModel, limits: Limits, du_to, W_x_seq, W_u_seq, C_end: Polytope) -> list[Polytope]:
+def transition_sets(model: IncrementalModel, limits: Limits, du_to, W_x_seq, W_u_seq, C_end: Polytope,
+                    lifted: list | None = None) -> list[Polytope]:
     """T_0, ..., T_D (module docstring) for the transition bounds ``W_x_seq[s]``, ``W_u_seq[s]``,
     s = 0 .. D-1, ending in ``C_end`` (= T_D, robustly invariant for the bounds from D on).
-    An empty T_s makes every earlier one empty: no safe switch with this dwell."""
+    An empty T_s makes every earlier one empty: no safe switch with this dwell. ``lifted``, if
+    given, is filled with the (A, b) over (x, Delta u) that T_s is the projection of (the
+    admissible steps at s), s = 0 .. D-1 (None where T_{s+1} is empty)."""
     W_x_seq, W_u_seq = np.atleast_2d(np.asarray(W_x_seq, float)), np.atleast_2d(np.asarray(W_u_seq, float))
     if W_x_seq.shape[0] != W_u_seq.shape[0]:
         raise ValueError("W_x_seq and W_u_seq need the same number of steps")
@@ -51,9 +54,13 @@ def transition_sets(model: IncrementalModel, limits: Limits, du_to, W_x_seq, W_u
         nxt = sets[0]
         if nxt.is_empty():
             sets.insert(0, Polytope.empty(n))
+            if lifted is not None:
+                lifted.insert(0, None)
             continue
         cs = constraint_set(model, limits, du_to, W_x_seq[s], W_u_seq[s])
         A, b = _lift(cs, nxt, Box.symmetric(W_x_seq[s]))
+        if lifted is not None:
+            lifted.insert(0, (A, b))
         T = _project_inputs(A, b, n, None).reduce()
         sets.insert(0, T)
     return sets

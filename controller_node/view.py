@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import threading
 import time
 from collections import deque
@@ -39,6 +38,7 @@ import numpy as np
 from protocol.config import ConfigError
 
 from .loop import as_observation
+from .report import _jsonable
 
 __all__ = ["ViewStore", "ViewedActuatorPort", "ViewedPlantPort", "start_view", "parse_address", "strict"]
 
@@ -53,18 +53,8 @@ LOOPBACK = "127.0.0.1"
 
 
 def strict(x):
-    """x as plain JSON values: arrays to lists, NaN and infinity to None."""
-    if isinstance(x, np.ndarray):
-        return strict(x.tolist())
-    if isinstance(x, (np.floating, np.integer, np.bool_)):
-        return strict(x.item())
-    if isinstance(x, float):
-        return x if math.isfinite(x) else None
-    if isinstance(x, dict):
-        return {str(k): strict(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple, deque)):
-        return [strict(v) for v in x]
-    return x
+    """x as plain JSON values: arrays to lists, NaN and infinity to None (as ``summary.json``)."""
+    return _jsonable(x)
 
 
 def _f(v) -> list:
@@ -161,16 +151,14 @@ class ViewStore:
         self.event(f"{name}-switching: t={sw['t']:g} s: switch {sw['from']} -> {sw['to']}")
 
     def _section(self, neg, model, e):
-        from .invariance import admissible_inputs
-        from .report import rai_section
+        from .report import c_section
 
         if getattr(neg.rci, "method", "exact") == "implicit":
             return None, "C is implicit (a lifted set): it has no explicit section to draw"
         if e is None:
             return None, "no equilibrium direction of the first reference: no section"
         try:
-            L = admissible_inputs(neg.constraints, neg.rci.C)
-            V = rai_section(L.A, L.b, e, model.n)
+            V = c_section(neg, model, e)
         except Exception as exc:   # the view never stops the run
             return None, f"section not computed ({type(exc).__name__})"
         return (V.tolist(), "") if len(V) else (None, "the section is empty or unbounded")
