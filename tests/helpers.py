@@ -157,6 +157,13 @@ def wait_alive(session, key: str, timeout: float = 10.0) -> None:
     assert wait_for_liveliness(session, key, timeout), f"no liveliness token at {key}"
 
 
+def genuine_state(key: str, state) -> bool:
+    """Does the plant state carry the tag of the session key ``key`` (protocol.auth)?"""
+    from protocol.auth import state_tag, tag_ok
+
+    return tag_ok(state_tag(key, state.loop_id, state.seq, state.k, state.t, state.x_p, state.u_held), state.auth)
+
+
 class ControllerSession:
     """A contract session opened by hand over Zenoh, as a test's stand-in controller: one
     error-set request for the vehicle case (du_max 0.3 degree unless given), accepted under
@@ -193,7 +200,4 @@ class ControllerSession:
         return Command(loop_id=loop_id, seq=seq, k=k, u=u, auth=command_tag(self.key, loop_id, seq, k, u))
 
     def genuine(self, state) -> bool:
-        from protocol.auth import state_tag, tag_ok
-
-        return tag_ok(state_tag(self.key, state.loop_id, state.seq, state.k, state.t, state.x_p, state.u_held),
-                      state.auth)
+        return genuine_state(self.key, state)

@@ -26,7 +26,7 @@ from controller_node.case import load_case
 from controller_node.composition import CompositePort
 from controller_node.design import negotiate_design
 from controller_node.negotiation import NegotiationError
-from protocol import ErrorReply, ErrorSetReply, Keys, decode, encode
+from protocol import ErrorSetReply, Keys, encode
 from protocol.casefile import parse_case, read_case_file
 from protocol.composition import CompositeAcceptance, SupplierTerms
 from protocol.config import ConfigError, load_toml

@@ -53,6 +53,12 @@ def _demo_request(case):
     return [(case.ts, [float(v) for v in case.nominal_du_max])]
 
 
+def _free_requests(case, n):
+    """``n`` requests at T_s = 0.02 .. 1 s (geometric), each with the demo's Delta u_max."""
+    du = float(case.nominal_du_max[0])
+    return [(float(t), [du]) for t in np.geomspace(0.02, 1.0, n)]
+
+
 def _rel(a, b):
     return abs(a / b - 1.0)
 
@@ -118,7 +124,7 @@ def test_free_requests_at_many_ts_narrow_the_set_more_than_a_menu(vehicle):
         replies_for(act, A_p, B_p, [(0.1, [du])], on_menu)
     menu_replies = replies_for(act, A_p, B_p, [(t, list(d)) for t, d in menu], on_menu)
     free = Disclosure(round_digits=2)
-    free_replies = replies_for(act, A_p, B_p, [(float(t), [du]) for t in np.geomspace(0.02, 1.0, 40)], free)
+    free_replies = replies_for(act, A_p, B_p, _free_requests(case, 40), free)
     cs_menu = consistent_set(menu_replies, A_p, B_p, on_menu)
     cs_free = consistent_set(free_replies, A_p, B_p, free)
     for cs, replies, dis in [(cs_menu, menu_replies, on_menu), (cs_free, free_replies, free)]:
@@ -135,9 +141,8 @@ def test_twenty_free_requests_find_the_true_basin_and_a_consistent_set(vehicle):
     # measured (3 digits): fit off by 5.5e-6 / 7.7e-5, widths 8.9e-6 / 4.0e-5 (omega_n / zeta)
     case, act, wn, zeta = vehicle
     A_p, B_p = case.plant.A, case.plant.B
-    du = float(case.nominal_du_max[0])
     dis = Disclosure(round_digits=3)
-    replies = replies_for(act, A_p, B_p, [(float(t), [du]) for t in np.geomspace(0.02, 1.0, 20)], dis)
+    replies = replies_for(act, A_p, B_p, _free_requests(case, 20), dis)
     assert is_consistent(wn, zeta, replies, A_p, B_p, dis)
     fit = fit_second_order(replies, A_p, B_p, dis)
     # the wrong minimum is 3.6e-3 / 8.8e-3 off
@@ -156,9 +161,8 @@ def test_consistent_set_from_a_fit_in_a_wrong_basin(vehicle):
     # (3 digits, 20 requests) with no other candidates, the phase 1 / hinge search on rings finds it
     case, act, wn, zeta = vehicle
     A_p, B_p = case.plant.A, case.plant.B
-    du = float(case.nominal_du_max[0])
     dis = Disclosure(round_digits=3)
-    replies = replies_for(act, A_p, B_p, [(float(t), [du]) for t in np.geomspace(0.02, 1.0, 20)], dis)
+    replies = replies_for(act, A_p, B_p, _free_requests(case, 20), dis)
     wrong = FitResult(omega_n=4.581633785562499, zeta=0.48934594604495374, residual=0.15, consistent=False,
                       evals=0)
     assert not is_consistent(wrong.omega_n, wrong.zeta, replies, A_p, B_p, dis)

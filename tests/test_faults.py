@@ -21,10 +21,11 @@ from controller_node.monitor import ContractMonitor
 from controller_node.negotiation import negotiate
 from controller_node.plant import load_case
 from controller_node.remote import ActuatorUnavailable, BenchProtocolError, RemoteError, ZenohActuatorPort, ZenohBench
-from protocol import Command, ContractAck, ErrorReply, Keys, LoopStart, PlantState, decode, encode
+from protocol import Command, ContractAck, Keys, LoopStart, PlantState, decode, encode
 from protocol.auth import command_tag, new_session_key, request_tag, state_tag, tag_ok
 
 from helpers import ACTUATOR, CASE, ROOT, ControllerSession, actuator, controller, wait_alive, zenoh_session  # noqa: F401
+from helpers import ask as ask_bytes, genuine_state
 
 KEYS = Keys()
 SLOW = ROOT / "tests" / "data" / "slow_actuator.toml"
@@ -34,15 +35,9 @@ DU = np.array([np.deg2rad(0.3)])
 
 
 def ask(session, key, msg, timeout=5.0):
-    """One query: ("ok", decoded reply) or ("err", ErrorReply)."""
-    (r,) = list(session.get(key, payload=encode(msg), timeout=timeout))
-    if r.ok is not None:
-        return "ok", decode(r.ok.payload.to_bytes())
-    return "err", decode(r.err.payload.to_bytes(), ErrorReply)
-
-
-def tagged_state_ok(key, st) -> bool:
-    return tag_ok(state_tag(key, st.loop_id, st.seq, st.k, st.t, st.x_p, st.u_held), st.auth)
+    """helpers.ask with ``msg`` encoded: ("ok", decoded reply) or ("err", ErrorReply)."""
+    kind, value = ask_bytes(session, key, encode(msg), timeout)
+    return kind, decode(value) if kind == "ok" else value
 
 
 def session_key_from_tap(path) -> str:
@@ -175,7 +170,7 @@ def test_controller_killed_during_closed_loop(actuator, tmp_path):
         time.sleep(1.0)   # the bench keeps time, holding the last command
         held = [m for m in states.items if m.k > k_at_kill + 1]
         assert held and all(m.u_held == held[0].u_held for m in held)
-        assert all(m.loop_id == loop_id and tagged_state_ok(owner_key, m) for m in states.items)
+        assert all(m.loop_id == loop_id and genuine_state(owner_key, m) for m in states.items)
         # an observer cannot ask for the verdict of a loop it does not own: untagged, or tagged
         # under a key it made up, or with a session of its own
         for req in (LoopStart(loop_id=loop_id),
@@ -192,7 +187,7 @@ def test_controller_killed_during_closed_loop(actuator, tmp_path):
         # for 60 s): the other session starts its own loop now
         kind, st = ask(obs, KEYS.bench_reset, other.loop_start("obs-1"))
         assert kind == "ok" and st.loop_id == "obs-1" and st.k == 0 and other.genuine(st)
-        assert not tagged_state_ok(owner_key, st)
+        assert not genuine_state(owner_key, st)
         # the owner's verdict (with the dead controller's key): lost, commands missing
         kind, rep = ask(obs, KEYS.bench_report, LoopStart(loop_id=loop_id, auth=request_tag(owner_key, "report",
                                                                                            loop_id)))
@@ -505,7 +500,7 @@ def test_actuator_rejects_or_clamps_commands_that_breach_the_contract(actuator, 
         pub.put(encode(command(1, 1, [held + 0.5 * DU[0]])))   # within the contract
         assert states.wait(lambda it: len(it) == 2)
         assert states.items[1].u_held[0] == pytest.approx(held + 0.5 * DU[0])
-        assert all(tagged_state_ok(key, m) for m in states.items)
+        assert all(genuine_state(key, m) for m in states.items)
         kind, rep = ask(s, KEYS.bench_report, start("B", "report"))
         assert kind == "ok", rep
         assert rep.contract_breaches == 1 and rep.steps == 2

@@ -66,7 +66,6 @@ import queue
 import re
 import struct
 import subprocess
-import sys
 import threading
 import time
 import tomllib
@@ -82,7 +81,7 @@ from actuator_node.error_sets import error_sets
 from actuator_node.model import load_actuator
 from actuator_node.service import LOOP_IDLE_SECONDS, LOOPS_KEPT, SESSIONS_KEPT
 from actuator_node.switching import switch_bounds
-from casestudy.demo import _env, free_port, start_actuator, stop
+from casestudy.demo import free_port, start_actuator, stop
 from protocol import (
     MESSAGE_TYPES, ActuatorDeclaration, BenchReport, Command, ContractAck, ContractAcceptance, ErrorCode,
     ErrorReply, ErrorSetReply, ErrorSetRequest, Keys, LoopStart, PlantState, ProtocolError, SwitchBoundsReply,
@@ -95,7 +94,7 @@ from protocol.messages import (
     DEFAULT_CONTROLLER_ID, ID_PATTERN, MAX_INDEX, MAX_SWITCH_STEPS, MAX_TEXT_LENGTH, ContractQuery,
 )
 
-from helpers import ACTUATOR, CASE, wait_alive, zenoh_session
+from helpers import ACTUATOR, CASE, controller, genuine_state, wait_alive, zenoh_session
 
 KEYS = Keys()
 TIMEOUT = 5.0            # per query, as the controller uses it (and for every valid request here)
@@ -501,10 +500,6 @@ def _command(key: str | None, loop_id: str, seq: int, k: int, u: list[float]) ->
     return Command(loop_id=loop_id, seq=seq, k=k, u=u, auth=None if key is None else command_tag(key, loop_id, seq, k, u))
 
 
-def _genuine(key: str, st1: PlantState) -> bool:
-    return tag_ok(state_tag(key, st1.loop_id, st1.seq, st1.k, st1.t, st1.x_p, st1.u_held), st1.auth)
-
-
 REQUEST_TYPE = {KEYS.error_sets: ErrorSetRequest, KEYS.switch_bounds: SwitchBoundsRequest,
                 KEYS.contract: ContractAcceptance, KEYS.contract_current: ContractQuery, KEYS.bench_reset: LoopStart,
                 KEYS.bench_report: LoopStart}
@@ -804,7 +799,7 @@ class NodeOracle:
         st0 = decode(value, PlantState)
         assert (st0.loop_id, st0.k, st0.seq, st0.t, st0.x_p, st0.u_held, st0.realtime) == \
             (msg.loop_id, 0, 0, 0.0, [0.0] * len(PLANT["A"]), [0.0] * MODEL.m, False), where
-        assert _genuine(sess.key, st0), f"the state at k = 0 does not carry the session's tag: {where}"
+        assert genuine_state(sess.key, st0), f"the state at k = 0 does not carry the session's tag: {where}"
         if cur is not None and cur.sess is sess:
             cur.ended = True   # the owner restarts
         loop = LoopModel(msg.loop_id, sess)
@@ -1268,7 +1263,7 @@ def test_fuzz_optional_fields(node, oracle):
         sub.undeclare()
         pub.undeclare()
     assert [(x.loop_id, x.k) for x in seen] == [(lid, i) for i in range(1, loop.applied + 1)]
-    assert all(_genuine(sess.key, x) for x in seen)
+    assert all(genuine_state(sess.key, x) for x in seen)
     ora.expect(s, KEYS.bench_report, _loop_start(sess.key, lid, "report", FIELDS_ID), "report ok")
     print(f"\noptional fields: {len(distinct)} distinct payloads; outcomes {dict(sorted(labels.items()))}; "
           f"commands {outcomes}; sessions swept {swept}")
@@ -1350,7 +1345,7 @@ def test_fuzz_command_subscriber(node, oracle):
                 return
             st1 = decode(data, PlantState)
             assert st1.loop_id in states, f"a state for an unknown loop: {st1}"
-            assert _genuine(me.key, st1), f"a state without the session's tag: {st1}"
+            assert genuine_state(me.key, st1), f"a state without the session's tag: {st1}"
             states[st1.loop_id].append((st1.k, st1.seq))
             if until == (st1.loop_id, st1.k):
                 return
@@ -1413,10 +1408,7 @@ def test_fuzz_command_subscriber(node, oracle):
 # --------------------------------------------------------------------------- controller node
 
 def _controller(port: int, out) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "controller_node", "run", "--plant", str(CASE),
-                             "--connect", f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0",
-                             "--designs", "nominal", "--out", str(out), "--wait", "30"],
-                            env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return controller(port, out, "--designs", "nominal", "--wait", "30")
 
 
 def _nominal_run(proc: subprocess.Popen, out) -> dict:

@@ -14,7 +14,7 @@ from actuator_node.intersample import intersample_bounds, intersample_gains
 from actuator_node.model import load_actuator
 from actuator_node.port import LocalActuatorPort
 from controller_node.case import load_case
-from controller_node.negotiation import Declaration, ErrorSetAnswer, NegotiationError, negotiate
+from controller_node.negotiation import ErrorSetAnswer, NegotiationError, negotiate
 from protocol.config import ConfigError
 
 from helpers import ROOT

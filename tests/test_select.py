@@ -20,7 +20,7 @@ from protocol import ActuatorDeclaration, ContractAck, Keys, decode, encode
 from protocol.messages import ContractQuery
 from protocol.config import ConfigError
 
-from helpers import ACTUATOR, CASE, ROOT, ask, wait_alive
+from helpers import ACTUATOR, CASE, ROOT, ask, controller, wait_alive, zenoh_session
 
 FAST = ROOT / "cases" / "suppliers" / "steering_fast.toml"
 SLOW = ROOT / "cases" / "suppliers" / "steering_slow.toml"
@@ -194,11 +194,7 @@ def test_select_ranks_three_suppliers_skips_bad_peers_and_agrees_the_best(three,
     assert by["steering-fast"]["accepted"] is True
     assert "1 steering-fast" in r.stdout and "CHOSEN" in r.stdout
     # the chosen actuator holds the contract for this controller; the state dir keeps it
-    import zenoh
-
-    from protocol.session import make_config
-
-    s = zenoh.open(make_config(None, ["tcp/127.0.0.1:0"], [f"tcp/127.0.0.1:{three[1]}"]))
+    s = zenoh_session(three[1])
     try:
         k = Keys("cascade", "steering-fast")
         wait_alive(s, k.liveliness)
@@ -209,12 +205,10 @@ def test_select_ranks_three_suppliers_skips_bad_peers_and_agrees_the_best(three,
     stored = json.loads((tmp_path / "state" / "contract.json").read_text())
     assert stored["contract_id"] == by["steering-fast"]["contract"]["contract_id"]
     # ... so that controller-node run on the chosen actuator resumes it, no renegotiation
-    r = subprocess.run([sys.executable, "-m", "controller_node", "run", "--plant", str(CASE), "--connect",
-                        f"tcp/127.0.0.1:{three[1]}", "--listen", "tcp/127.0.0.1:0", "--id", "steering-fast",
-                        "--controller-id", "oem", "--designs", "robust", "--contract-deg", "2", "--state-dir",
-                        str(tmp_path / "state"), "--out", str(tmp_path / "run")],
-                       env=_env(), capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0, r.stderr
+    r = controller(three[1], tmp_path / "run", "--id", "steering-fast", "--controller-id", "oem", "--designs", "robust",
+                   "--contract-deg", "2", "--state-dir", str(tmp_path / "state"))
+    _, err = r.communicate(timeout=120)
+    assert r.returncode == 0, err
     run = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert any("resumed contract" in e for e in run["events"]) and run["runs"][0]["violations"] == 0
 

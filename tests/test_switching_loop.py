@@ -182,7 +182,7 @@ def test_switching_refuses_bad_transition_bounds(vehicle, port_cls, text):
 
 
 # ------------------------------------------------------------------ over Zenoh, real processes
-from helpers import actuator, ask, wait_alive, zenoh_session  # noqa: E402,F401  (fixture)
+from helpers import actuator, ask, controller, wait_alive, zenoh_session  # noqa: E402,F401  (fixture)
 
 
 def test_switch_bounds_over_zenoh_match_the_model_and_refuse_bad_requests(actuator, vehicle, tmp_path):
@@ -240,8 +240,6 @@ def test_switching_design_over_zenoh_two_processes(actuator, tmp_path):
     make demo shows, with the bench's verdict (true cascade, every command checked against the
     accepted fast contract) and fig6_switching.png."""
     import json
-
-    from helpers import controller
 
     _, port = actuator()
     out = tmp_path / "out"

@@ -10,7 +10,6 @@ import re
 import subprocess
 import time
 import urllib.request
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,6 +17,15 @@ import pytest
 from helpers import CASE, actuator, controller  # noqa: F401  (actuator: fixture)
 
 CHROMIUM = "/usr/bin/chromium"
+needs_chromium = pytest.mark.skipif(not os.path.exists(CHROMIUM), reason="no /usr/bin/chromium: install the Debian "
+                                    "package chromium (make test does it when apt-get exists)")
+
+
+def _dump_dom(url: str, profile, budget_ms: int) -> subprocess.CompletedProcess:
+    """The page at ``url`` rendered by headless Chromium; its DOM is the process's stdout."""
+    return subprocess.run([CHROMIUM, "--headless=new", "--no-sandbox", "--disable-gpu", f"--user-data-dir={profile}",
+                           f"--virtual-time-budget={budget_ms}", "--dump-dom", url],
+                          capture_output=True, text=True, timeout=60)
 
 
 def _store(max_points=5):
@@ -150,14 +158,11 @@ def test_a_real_run_served_as_json(view_run):
     assert proc.poll() is None                                     # still holding the page
 
 
-@pytest.mark.skipif(not os.path.exists(CHROMIUM), reason="no /usr/bin/chromium: install the Debian package "
-                    "chromium (make test does it when apt-get exists)")
+@needs_chromium
 def test_the_page_in_headless_chromium(view_run, tmp_path):
     proc, url, doc = view_run
     profile = tmp_path / "chromium-profile"
-    out = subprocess.run([CHROMIUM, "--headless=new", "--no-sandbox", "--disable-gpu", f"--user-data-dir={profile}",
-                          "--virtual-time-budget=4000", "--dump-dom", url],
-                         capture_output=True, text=True, timeout=60)
+    out = _dump_dom(url, profile, 4000)
     dom = out.stdout
     assert "<body" in dom, out.stderr[-2000:]
     body = dom[dom.index("<body"):dom.index("<script")]
@@ -195,8 +200,7 @@ def test_run_refuses_a_view_on_another_host(tmp_path, capsys):
     assert "binds to 127.0.0.1 only" in capsys.readouterr().err
 
 
-@pytest.mark.skipif(not os.path.exists(CHROMIUM), reason="no /usr/bin/chromium: install the Debian package "
-                    "chromium (make test does it when apt-get exists)")
+@needs_chromium
 def test_peer_and_case_texts_stay_text_in_the_browser(tmp_path):
     """A hostile event text (from a peer) and signal name (from a case file) are shown as text."""
     from controller_node.view import start_view
@@ -213,9 +217,7 @@ def test_peer_and_case_texts_stay_text_in_the_browser(tmp_path):
     st.round_asked(np.array([0.005]))           # a round in flight: asked, not answered yet
     v = start_view(st, "127.0.0.1:0")
     try:
-        out = subprocess.run([CHROMIUM, "--headless=new", "--no-sandbox", "--disable-gpu",
-                              f"--user-data-dir={tmp_path / 'profile'}", "--virtual-time-budget=3000",
-                              "--dump-dom", v.url], capture_output=True, text=True, timeout=60)
+        out = _dump_dom(v.url, tmp_path / "profile", 3000)
     finally:
         v.close()
     dom = out.stdout
