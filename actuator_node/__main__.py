@@ -16,7 +16,9 @@ import sys
 
 import numpy as np
 
-from protocol.cli import OneLineParser as _Parser, add_zenoh_args as _add_zenoh_args, number_arg, run_command
+from protocol.cli import (
+    OneLineParser as _Parser, add_busy_poll_arg, add_zenoh_args as _add_zenoh_args, number_arg, run_command,
+)
 from protocol.config import ConfigError
 
 
@@ -66,6 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--bench-actuator", metavar="ACT.toml",
                    help="simulate this actuator on the bench instead of the declared one (fault tests: a "
                         "slower actuator than declared breaches the contract)")
+    add_busy_poll_arg(s, "the owner's next command")
     b = sub.add_parser("bench", help="run the bench of a composite plant (true plant and every supplier's actuator)",
                        description="The physical world of a plant whose inputs are driven by several suppliers' "
                        "actuators ([composition] of the case file): the true plant and every true actuator, over "
@@ -83,6 +86,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--on-breach", choices=["reject", "clamp"], default="reject",
                    help="a command outside U_a or stepping beyond the agreed Delta U of its channel is rejected "
                         "(the last command is held) or clamped (default: reject)")
+    add_busy_poll_arg(b, "the owner's next command")
     return ap
 
 

@@ -93,6 +93,15 @@ class Bench:
         B_s = np.vstack([P.B @ a.D, a.B])
         self._Ad, self._Bd = zoh(A_s, B_s, self.ts)
         self._Af, self._Bf = zoh(A_s, B_s, self.ts / self.substeps)
+        # the fine grid in one product per period: x(t + i T_s / substeps) = Af^i x + G_i u with
+        # G_i = sum_{j < i} Af^j Bf, i = 1..substeps (the same recursion as stepping it, done once)
+        S, n_s = int(self.substeps), n_p + n_a
+        Phi, Gam = np.empty((S, n_s, n_s)), np.empty((S, n_s, m))
+        P_i, G_i = np.eye(n_s), np.zeros((n_s, m))
+        for i in range(S):
+            P_i, G_i = self._Af @ P_i, self._Af @ G_i + self._Bf
+            Phi[i], Gam[i] = P_i, G_i
+        self._Phi_f, self._Gam_f = Phi.reshape(S * n_s, n_s), Gam.reshape(S * n_s, m)
         u0 = np.zeros(m) if self.u0 is None else np.asarray(self.u0, float).reshape(m)
         x_p0 = np.zeros(n_p) if self.x_p0 is None else np.asarray(self.x_p0, float).reshape(n_p)
         self.x_s = np.concatenate([x_p0, a.G @ u0])
@@ -126,17 +135,13 @@ class Bench:
             raise ValueError("command contains NaN or infinity")
         up_k = self.u_p(u)
         y_k = self.plant.C @ self.x_s[: self.n_p] + self.plant.D @ up_k
-        y_fine = np.empty((self.substeps, y_k.shape[0]))
-        up_fine = np.empty((self.substeps, self.m))
-        xp_fine = np.empty((self.substeps, self.n_p))
         x = self.x_s
         x_k = x[: self.n_p].copy()
         Ca, Da, Cp, Dp = self.actuator.C, self.actuator.D, self.plant.C, self.plant.D
-        for i in range(self.substeps):
-            x = self._Af @ x + self._Bf @ u
-            up_fine[i] = Ca @ x[self.n_p :] + Da @ u
-            xp_fine[i] = x[: self.n_p]
-            y_fine[i] = Cp @ xp_fine[i] + Dp @ up_fine[i]
+        X = (self._Phi_f @ x + self._Gam_f @ u).reshape(self.substeps, -1)   # rows: the fine-grid states
+        xp_fine = X[:, : self.n_p].copy()
+        up_fine = X[:, self.n_p :] @ Ca.T + Da @ u
+        y_fine = xp_fine @ Cp.T + up_fine @ Dp.T
         y_hi = np.maximum(np.abs(y_k), np.abs(y_fine).max(axis=0))
         up_hi = np.maximum(np.abs(up_k), np.abs(up_fine).max(axis=0))
         # Advance with the exact one-period map (not the accumulated fine steps).

@@ -10,6 +10,7 @@ published outside every lock, with congestion control DROP.
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 
@@ -25,10 +26,19 @@ from protocol.tap import tap
 
 from .bench_loop import BenchLoop, Session
 
-__all__ = ["BenchQueryables", "LOOPS_KEPT", "LOOP_IDLE_SECONDS", "SESSIONS_KEPT"]
+__all__ = ["BUSY_POLL", "BenchQueryables", "LOOPS_KEPT", "LOOP_IDLE_SECONDS", "SESSIONS_KEPT"]
 
 log = logging.getLogger("actuator_node")
 
+#: How long the lockstep bench busy-polls for the owner's next command after each state it
+#: publishes (seconds; ``actuator-node serve --busy-poll-ms``). On this machine (a VM) a core
+#: that idles between two messages comes back with cold caches and a slow wake-up; polling keeps
+#: it warm at the cost of one busy core while a lockstep loop runs (benchmarks/bench_latency.py).
+#: The real-time bench never polls: its commands wait for the next tick anyway.
+BUSY_POLL = 0.005
+#: The command channel: a FIFO, so that a flood holds up its sender's link (Zenoh's receive
+#: thread waits) rather than pushing the owner's command out
+COMMAND_CHANNEL = 1024
 LOOPS_KEPT = 16                # loops whose reports can still be asked for
 LOOP_IDLE_SECONDS = 60.0       # a loop without a command of its owner for this long no longer blocks the bench
 SESSIONS_KEPT = 64             # contract sessions held (an idle one goes first)
@@ -38,19 +48,57 @@ class BenchQueryables:
     """The bench's queryables and subscribers (a mixin: the service provides ``_lock``,
     ``_sessions``, ``_loops``, ``_current``, ``counters``, ``_event``, ``_state_pub`` and the case)."""
 
-    def _declare_bench(self, s, k, realtime: bool) -> list:
+    def _declare_bench(self, s, k, realtime: bool, busy_poll: float = BUSY_POLL) -> list:
         """The bench's entities on session ``s`` (keys ``k``): reset and report queryables, the
-        command subscriber, the watch on controllers' tokens; and the real-time ticker."""
+        command subscriber (a channel that the thread ``bench-commands`` reads), the watch on
+        controllers' tokens; and the real-time ticker. Undeclaring the subscriber ends the reader."""
+        if not (isinstance(busy_poll, (int, float)) and 0 <= busy_poll <= 60):
+            raise ValueError(f"busy_poll must be a number of seconds in [0, 60], got {busy_poll!r}")
+        commands = s.declare_subscriber(k.command, zenoh.handlers.FifoChannel(COMMAND_CHANNEL))
         entities = [
             s.declare_queryable(k.bench_reset, self._guard(self._on_reset)),
             s.declare_queryable(k.bench_report, self._guard(self._on_report)),
-            s.declare_subscriber(k.command, self._on_command),
+            commands,
             s.liveliness().declare_subscriber(k.any_controller_liveliness, self._on_controller_liveliness),
         ]
+        self._command_reader = threading.Thread(target=self._read_commands,
+                                                args=(commands.handler, 0.0 if realtime else float(busy_poll)),
+                                                name="bench-commands", daemon=True)
+        self._command_reader.start()
         if realtime:
             self._ticker = threading.Thread(target=self._tick, name="bench-realtime", daemon=True)
             self._ticker.start()
         return entities
+
+    def _join_bench(self) -> None:
+        """(After the entities are undeclared.) Wait for the command reader to see its channel close."""
+        reader = getattr(self, "_command_reader", None)
+        if reader is not None and reader is not threading.current_thread():
+            reader.join(timeout=2)
+
+    def _read_commands(self, channel, busy_poll: float) -> None:
+        """The command subscriber's reader: each command is handled by :meth:`_on_command`, in
+        arrival order. After a command that produced the next lockstep state, the thread polls
+        the channel for ``busy_poll`` seconds (``os.sched_yield`` between polls, so any other
+        runnable thread still gets the core), then blocks in ``recv`` until the next one."""
+        try_recv, recv, yield_, monotonic = channel.try_recv, channel.recv, os.sched_yield, time.monotonic
+        spin_until = 0.0
+        while True:
+            try:
+                sample = try_recv()
+                if sample is None:
+                    if spin_until and monotonic() < spin_until:
+                        yield_()
+                        continue
+                    spin_until = 0.0
+                    sample = recv()
+            except zenoh.ZError:       # the subscriber was undeclared: the service is closing
+                return
+            try:
+                if self._on_command(sample) and busy_poll:
+                    spin_until = monotonic() + busy_poll
+            except Exception:          # never lose the reader: the next command must be read
+                log.exception("dropped a command")
 
     def _running(self, loop: BenchLoop | None) -> bool:
         """A loop blocks the bench (and its owner's contract) until its report is asked for, its
@@ -132,7 +180,12 @@ class BenchQueryables:
             loop.ended = True             # the owner has its verdict: the bench is free again
             return loop.report()
 
-    def _on_command(self, sample) -> None:
+    def _on_command(self, sample) -> bool:
+        """One command from the channel; True if it produced (and published) the next lockstep
+        state."""
+        # the command's arrival, as the floor's ping-pong times its pong: before decoding and checks
+        # (BenchLoop.latency takes it only for a command that passes them)
+        received = time.perf_counter()
         data = sample.payload.to_bytes() if len(sample.payload) <= MAX_PAYLOAD_BYTES else b""
         tap("actuator", "sub-in", sample.key_expr, data)
         try:
@@ -140,10 +193,10 @@ class BenchQueryables:
         except ProtocolError as exc:
             self.counters["errors"] += 1
             self._event(f"dropped a malformed command: {exc.code}", peer=True)
-            return
+            return False
         except Exception:
             log.exception("dropped a command")
-            return
+            return False
         event = msg = None
         peer = False
         with self._lock:
@@ -151,7 +204,7 @@ class BenchQueryables:
             if loop is None or loop.ended or cmd.loop_id != loop.loop_id:
                 if loop is not None:
                     loop.stale += 1          # another loop's (or none running): never applied
-                return
+                return False
             key = loop.owner.key
             if key is None or not tag_ok(command_tag(key, cmd.loop_id, cmd.seq, cmd.k, cmd.u), cmd.auth):
                 loop.foreign += 1            # not the owner's: counted, and it touches nothing
@@ -168,18 +221,18 @@ class BenchQueryables:
                     loop.last_cmd_seq = cmd.seq
                     loop.last_activity = time.monotonic()
                     self.counters["commands"] += 1
-                    loop.latency(time.perf_counter() - loop.published_at)
+                    loop.latency(received - loop.published_at)
                     u, event = self._check_contract(loop, u)
                     if self.realtime:
                         loop.pending = u
                     else:
                         loop.advance(u)
                         msg = loop.state()
-                        loop.published_at = time.perf_counter()
         if msg is not None:                  # publish outside the lock
-            self._publish_state(msg)
+            self._publish_state(msg, loop)
         if event is not None:
             self._event(event, peer=peer)
+        return msg is not None
 
     def _check_contract(self, loop: BenchLoop, u: np.ndarray) -> tuple[np.ndarray, str | None]:
         """Assume-guarantee at run time: the command must lie in U_a and step within the loop's
@@ -267,13 +320,15 @@ class BenchQueryables:
                     loop.pending = None
                     loop.advance(u)
                 msg = loop.state()
-                loop.published_at = time.perf_counter()
-            self._publish_state(msg)
+            self._publish_state(msg, loop)
 
-    def _publish_state(self, msg: PlantState) -> None:
+    def _publish_state(self, msg: PlantState, loop: BenchLoop) -> None:
+        """Encode and publish ``msg``; ``loop.published_at`` is stamped just before the put, where
+        the floor's ping-pong starts its clock (the command for this state can only follow it)."""
         # = encode(msg): the wire map built directly (protocol.codec.encode_state)
         data = encode_state(msg.loop_id, msg.seq, msg.k, msg.t, msg.x_p, msg.u_held, msg.auth, msg.realtime)
         tap("actuator", "put", self.keys.plant_state, data)
+        loop.published_at = time.perf_counter()
         try:
             self._state_pub.put(data)
         except Exception:

@@ -33,12 +33,13 @@ import zenoh
 
 from protocol import ContractAck, ErrorCode, Keys, ProtocolError, content_hash, decode, encode
 from protocol.composition import Composition, CompositeAcceptance
+from protocol.cli import busy_poll_seconds
 from protocol.config import ConfigError
 from protocol.messages import DEFAULT_CONTROLLER_ID, ContractQuery
 
 from .bench import BenchCase
 from .bench_loop import Session
-from .bench_service import BenchQueryables
+from .bench_service import BUSY_POLL, BenchQueryables
 from .model import ActuatorModel
 from .plumbing import QueryPlumbing, serve_until_stopped
 
@@ -83,7 +84,7 @@ class CompositeBench(QueryPlumbing, BenchQueryables):
 
     def __init__(self, session: "zenoh.Session", keys: Keys, composition: Composition, truth: ActuatorModel,
                  bench: BenchCase, realtime: bool = False, substeps: int = 30, on_breach: str = "reject",
-                 verify_timeout: float = 5.0):
+                 verify_timeout: float = 5.0, busy_poll: float = BUSY_POLL):
         if on_breach not in ("reject", "clamp"):
             raise ConfigError(f"--on-breach: expected reject or clamp, got {on_breach!r}")
         self.session, self.keys, self.composition = session, keys, composition
@@ -105,7 +106,7 @@ class CompositeBench(QueryPlumbing, BenchQueryables):
                                               express=True)
         self._events = s.declare_publisher(k.events, congestion_control=zenoh.CongestionControl.DROP)
         self._entities = [s.declare_queryable(k.contract, self._on_contract_query)] + \
-            self._declare_bench(s, k, realtime)
+            self._declare_bench(s, k, realtime, busy_poll)
         self._token = s.liveliness().declare_token(k.liveliness)
 
     # the composite contract (the plumbing, _answer, _guard, _reply_err, _event: QueryPlumbing) ----
@@ -186,6 +187,7 @@ class CompositeBench(QueryPlumbing, BenchQueryables):
                 e.undeclare()
             except Exception:
                 pass
+        self._join_bench()
 
 
 def parse_bench_actuators(values, composition: Composition) -> dict[str, str]:
@@ -216,6 +218,7 @@ def bench_main(args) -> int:
     from .bench import load_bench_case
     from .model import load_actuator
 
+    busy_poll = busy_poll_seconds(args)
     cf = read_case_file(args.bench_case)
     if cf.composition is None:
         raise ConfigError(f"{args.bench_case}: no [composition] table; the bench of a plant with one actuator "
@@ -236,7 +239,7 @@ def bench_main(args) -> int:
 
     def start(session):
         svc = CompositeBench(session, keys, cf.composition, truth, case, realtime=args.realtime,
-                             substeps=args.substeps, on_breach=args.on_breach)
+                             substeps=args.substeps, on_breach=args.on_breach, busy_poll=busy_poll)
         log.info("bench %s of %s serving (%s)", bench_id, ", ".join(files), "real time" if args.realtime else "lockstep")
         return svc
 

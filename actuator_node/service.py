@@ -55,6 +55,7 @@ from protocol import (
     ProtocolError, decode, encode,
 )
 from protocol.auth import issuer_tag, tag_ok
+from protocol.cli import busy_poll_seconds
 from protocol.config import ConfigError
 from protocol.contract_store import (
     CONTRACT_FILE, ContractMismatch, clean_temp, contract_file, fingerprint, load_contract, save_contract,
@@ -63,7 +64,7 @@ from protocol.messages import DEFAULT_CONTROLLER_ID, ContractQuery, Offer, Switc
 
 from .bench import BenchCase
 from .bench_loop import BenchLoop, Session
-from .bench_service import LOOP_IDLE_SECONDS, LOOPS_KEPT, SESSIONS_KEPT, BenchQueryables  # noqa: F401 (re-exported)
+from .bench_service import BUSY_POLL, LOOP_IDLE_SECONDS, LOOPS_KEPT, SESSIONS_KEPT, BenchQueryables  # noqa: F401 (re-exported)
 from .disclosure import Disclosure
 from .error_sets import MAX_HORIZON, ROUNDOFF_INFLATION, TAIL_ABS_TOL, TAIL_REL_TOL, check_request, error_gains
 from .intersample import intersample_bounds, intersample_gains
@@ -96,7 +97,8 @@ class ActuatorService(QueryPlumbing, BenchQueryables):
     def __init__(self, session: "zenoh.Session", keys: Keys, model: ActuatorModel,
                  bench: BenchCase | None = None, realtime: bool = False, substeps: int = 30,
                  state_dir: str | None = None, on_breach: str = "reject",
-                 bench_actuator: ActuatorModel | None = None, disclosure: Disclosure | None = None):
+                 bench_actuator: ActuatorModel | None = None, disclosure: Disclosure | None = None,
+                 busy_poll: float = BUSY_POLL):
         if on_breach not in ("reject", "clamp"):
             raise ConfigError(f"--on-breach: expected reject or clamp, got {on_breach!r}")
         self.session, self.keys, self.model = session, keys, model
@@ -147,7 +149,7 @@ class ActuatorService(QueryPlumbing, BenchQueryables):
             s.declare_queryable(k.ping, self._on_ping),
         ]
         if bench is not None:
-            self._entities += self._declare_bench(s, k, realtime)
+            self._entities += self._declare_bench(s, k, realtime, busy_poll)
         # last: the token says "ready"
         self._token = s.liveliness().declare_token(k.liveliness)
 
@@ -418,6 +420,7 @@ class ActuatorService(QueryPlumbing, BenchQueryables):
             except Exception:
                 pass
         self._worker.join(timeout=2)
+        self._join_bench()
 
 
 def serve_main(args) -> int:
@@ -435,6 +438,7 @@ def serve_main(args) -> int:
     case = load_bench_case(args.bench_case) if args.bench_case else None
     if case is not None and case.plant.B.shape[1] != model.m:
         raise ConfigError(f"{args.bench_case}: plant.B has {case.plant.B.shape[1]} input(s), the actuator {model.m}")
+    busy_poll = busy_poll_seconds(args)
     disclosure = Disclosure(getattr(args, "round_digits", None),
                             load_menu(args.menu, model.m) if getattr(args, "menu", None) else None)
     try:
@@ -446,7 +450,7 @@ def serve_main(args) -> int:
     def start(session):
         svc = ActuatorService(session, keys, model, case, realtime=args.realtime, substeps=args.substeps,
                               state_dir=args.state_dir, on_breach=args.on_breach, bench_actuator=truth,
-                              disclosure=disclosure)
+                              disclosure=disclosure, busy_poll=busy_poll)
         log.info("actuator %s serving under %s (bench: %s)", keys.actuator_id, keys.actuator,
                  "off" if case is None else ("real time" if args.realtime else "lockstep"))
         return svc

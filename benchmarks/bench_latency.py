@@ -44,6 +44,21 @@ s = open_session(make_config(None, [f"tcp/127.0.0.1:{sys.argv[1]}"], []))
 pub = s.declare_publisher(sys.argv[4] + "/pong", congestion_control=zenoh.CongestionControl.DROP, express=True)
 if sys.argv[3] == "callback":      # echo from the subscriber callback
     sub = s.declare_subscriber(sys.argv[4] + "/ping", lambda sample: pub.put(sample.payload.to_bytes()))
+elif sys.argv[3] == "poll":        # a thread polls a FIFO channel, as both nodes' loops do: for
+    import os, time                # 5 ms after each message without sleeping, then it blocks
+    sub = s.declare_subscriber(sys.argv[4] + "/ping", zenoh.handlers.FifoChannel(64))
+    def echo():
+        h, until = sub.handler, 0.0
+        while True:
+            sample = h.try_recv()
+            if sample is None:
+                if time.monotonic() < until:
+                    os.sched_yield()
+                    continue
+                sample = h.recv()
+            pub.put(sample.payload.to_bytes())
+            until = time.monotonic() + 0.005
+    threading.Thread(target=echo, daemon=True).start()
 else:                              # hand each ping to the main thread, which echoes it
     q = queue.SimpleQueue()
     sub = s.declare_subscriber(sys.argv[4] + "/ping", lambda sample: q.put(sample.payload.to_bytes()))
@@ -61,7 +76,9 @@ PAYLOAD = bytes(220)          # about a plant state of the vehicle case with its
 class PingPong:
     """The raw ping-pong against one echo process. ``mode`` "callback": each side answers from its
     subscriber callback (Zenoh and Python's callback, nothing else); "main": each side hands the
-    message from the callback to its main thread (a queue), which publishes."""
+    message from the callback to its main thread (a queue), which publishes; "poll": the echo
+    polls a FIFO channel without sleeping (what both nodes do in a lockstep loop), this side
+    answers in its callback."""
 
     def __init__(self, mode: str, key: str):
         import queue
@@ -102,7 +119,7 @@ class PingPong:
     def measure(self, n: int) -> list[float]:
         """``n`` round trips, in seconds."""
         times: list[float] = []
-        if self.mode == "main":
+        if self.mode == "main":       # "poll": this side as in "callback"
             for _ in range(n):
                 t = time.perf_counter()
                 self.pub.put(PAYLOAD)
@@ -143,7 +160,7 @@ class Loops:
     """An actuator node (lockstep or real time) with the vehicle case's 0.3 degree contract
     agreed; :meth:`run` runs closed loops and returns the bench's reports."""
 
-    def __init__(self, realtime: bool):
+    def __init__(self, realtime: bool, busy_poll_ms: float = 5.0):
         from controller_node.mpc import MPC
         from controller_node.negotiation import negotiate
         from controller_node.plant import load_case
@@ -156,7 +173,7 @@ class Loops:
         keys = Keys()
         port = free_port()
         self.act = start_actuator(port, cases / "steering_actuator.toml", cases / "vehicle_steering.toml",
-                                  extra=["--realtime"] if realtime else ())
+                                  extra=(["--realtime"] if realtime else []) + ["--busy-poll-ms", f"{busy_poll_ms:g}"])
         self.s = open_session(make_config(None, ["tcp/127.0.0.1:0"], [f"tcp/127.0.0.1:{port}"]))
         assert wait_for_liveliness(self.s, keys.liveliness, 10)
         self.model = case.plant.sampled(case.ts).incremental()
@@ -164,7 +181,7 @@ class Loops:
         self.neg = negotiate(p, self.model, case.y_max, case.u_max, case.du_max_list[2])
         p.accept(self.neg.contract)
         self.mpc = MPC(self.neg.constraints, self.neg.rci.C, case.Q, case.R, case.horizon)
-        self.bench = ZenohBench(self.s, keys, timeout=5)
+        self.bench = ZenohBench(self.s, keys, timeout=5, busy_poll=busy_poll_ms / 1000)
         self.bench.bind(p.controller_id, p.session_key)
         self.n = 0
 
@@ -192,33 +209,46 @@ def main(argv=None) -> int:
     ap.add_argument("--pings", type=int, default=200, help="round trips of each ping-pong per round")
     ap.add_argument("--rt-steps", type=int, default=12)
     args = ap.parse_args(argv)
-    floor, handed, reps = [], [], []
-    pp = [PingPong("callback", "latency/a"), PingPong("main", "latency/b")]
-    loops = Loops(realtime=False)
+    from protocol.cli import pin_blas_threads
+
+    pin_blas_threads()      # as both nodes do (make bench does it as well)
+    trips = {m: [] for m in ("callback", "main", "poll")}
+    reps = {"loop-polled": [], "loop-callback": []}
+    pp = {m: PingPong(m, f"latency/{m}") for m in trips}
+    loops = {"loop-polled": Loops(realtime=False), "loop-callback": Loops(realtime=False, busy_poll_ms=0)}
     try:
-        for _ in range(args.rounds):          # interleaved, so that all three see the same machine state
-            floor += pp[0].measure(args.pings)
-            handed += pp[1].measure(args.pings)
-            reps += loops.run(1, 34)
+        for _ in range(args.rounds):          # interleaved, so that all of them see the same machine state
+            for m, p in pp.items():
+                trips[m] += p.measure(args.pings)
+            for name, lp in loops.items():
+                reps[name] += lp.run(1, 34)
     finally:
-        loops.close()
-        for p in pp:
+        for lp in loops.values():
+            lp.close()
+        for p in pp.values():
             p.close()
-    f_med, f_p99 = statistics.median(floor), float(np.percentile(floor, 99))
-    h_med, h_p99 = statistics.median(handed), float(np.percentile(handed, 99))
-    l_med = statistics.median(r.latency_median for r in reps)
-    l_p99 = statistics.median(r.latency_p99 for r in reps)
+    stats = {m: (statistics.median(v), float(np.percentile(v, 99))) for m, v in trips.items()}
+    for name, rs in reps.items():
+        stats[name] = (statistics.median(r.latency_median for r in rs), statistics.median(r.latency_p99 for r in rs))
+    n = len(reps["loop-polled"])
     print(f"Loop latency beside Zenoh's floor, one run, {args.rounds} interleaved rounds "
           "(target: lockstep median <= 2x the floor)")
-    print(f"  {'':66} {'median':>8} {'p99':>8}")
-    rows = [(f"raw pub/sub ping-pong, callback to callback (floor, {len(floor)} trips)", f_med, f_p99),
-            (f"raw pub/sub ping-pong, via each side's main thread ({len(handed)} trips)", h_med, h_p99),
-            (f"lockstep loop, state published -> command received ({len(reps)} x 34)", l_med, l_p99)]
-    for label, med, p99 in rows:
-        print(f"  {label:66} {med * 1e6:6.0f}us {p99 * 1e6:6.0f}us")
-    print(f"  lockstep / floor: median {l_med / f_med:.2f}x, p99 {l_p99 / f_p99:.2f}x;   "
-          f"lockstep / main-thread ping-pong: median {l_med / h_med:.2f}x, p99 {l_p99 / h_p99:.2f}x")
-    print("  (loop: the median over the loops of each loop's median and of each loop's p99)")
+    print(f"  {'':78} {'median':>8} {'p99':>8}")
+    rows = [(f"raw pub/sub ping-pong, callback to callback (the floor, {len(trips['callback'])} trips)", "callback"),
+            (f"raw pub/sub ping-pong, via each side's main thread ({len(trips['main'])} trips)", "main"),
+            (f"raw pub/sub ping-pong, the echo polls its channel ({len(trips['poll'])} trips)", "poll"),
+            (f"lockstep loop, state published -> command received, busy polling ({n} x 34)", "loop-polled"),
+            (f"lockstep loop, the same with --busy-poll-ms 0 on both nodes ({n} x 34)", "loop-callback")]
+    for label, key in rows:
+        med, p99 = stats[key]
+        print(f"  {label:78} {med * 1e6:6.0f}us {p99 * 1e6:6.0f}us")
+    (f_med, f_p99), (q_med, q_p99) = stats["callback"], stats["poll"]
+    (l_med, l_p99), (c_med, c_p99) = stats["loop-polled"], stats["loop-callback"]
+    print(f"  lockstep / floor: median {l_med / f_med:.2f}x, p99 {l_p99 / f_p99:.2f}x   "
+          f"(without busy polling: median {c_med / f_med:.2f}x, p99 {c_p99 / f_p99:.2f}x)")
+    print(f"  lockstep / ping-pong with a polling echo: median {l_med / q_med:.2f}x, p99 {l_p99 / q_p99:.2f}x")
+    print("  (loop: the median over the loops of each loop's median and of each loop's p99; busy polling keeps a "
+          "core busy while a loop runs, see --busy-poll-ms)")
     rt = Loops(realtime=True)
     try:
         r = rt.run(1, args.rt_steps)[0]

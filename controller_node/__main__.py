@@ -16,7 +16,9 @@ import sys
 
 import numpy as np
 
-from protocol.cli import OneLineParser as _Parser, add_zenoh_args, number_arg, run_command
+from protocol.cli import (
+    OneLineParser as _Parser, add_busy_poll_arg, add_zenoh_args, busy_poll_seconds, number_arg, run_command,
+)
 from protocol.config import ConfigError
 
 
@@ -93,6 +95,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--view-hold", type=number_arg(positive=False), default=0.0, metavar="SECONDS",
                      help="with --view: keep serving the page this long after the run ends (default 0)")
     add_zenoh_args(run)
+    add_busy_poll_arg(run, "the bench's next plant state")
     from .selection_cli import add_parser as _add_select
 
     _add_select(sub)   # controller-node select (several suppliers: docs/selection.md)
@@ -266,6 +269,7 @@ def cmd_run(args) -> int:
     if any(d == "switching" for d, _ in plan) and (args.state_dir or comp is not None):
         raise ConfigError("--designs switching: holds two contracts of one actuator; not with --state-dir or a "
                           "composite case")
+    busy_poll = busy_poll_seconds(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     view = None
@@ -314,7 +318,8 @@ def cmd_run(args) -> int:
         else:
             port = ZenohActuatorPort(session, keys, args.timeout, retries=args.retries,
                                      controller_id=args.controller_id)
-        bench = ZenohBench(session, keys, args.timeout, watch=watch, busy_wait=args.wait)
+        bench = ZenohBench(session, keys, args.timeout, watch=watch, busy_wait=args.wait,
+                           busy_poll=busy_poll)
         if view is not None:
             from .view import ViewedActuatorPort, ViewedPlantPort
 

@@ -73,6 +73,7 @@ class ControlLoop:
             self.target = TargetCalculator(self.model, self.mpc.C, [sig], margin=self.eq_margin)
         self._plan: np.ndarray | None = None
         self._last_request: tuple | None = None
+        self._prepared: tuple | None = None      # (k, t, r, target) computed ahead by prepare()
 
     def measure(self, x_p, v_measured) -> np.ndarray:
         """The measured x_p(k) as a checked array; ``v_measured`` (the command the bench held, if
@@ -90,6 +91,23 @@ class ControlLoop:
             raise ValueError(f"plant state must be {self.model.sampled.plant.n} finite numbers")
         return x_p
 
+    def _request(self, k: int) -> tuple:
+        """(t, r, target) of instant k: the requested values r = reference(k T_s) and the target
+        calculator's equilibrium for them; what :meth:`prepare` computed ahead, if it was for k."""
+        p = self._prepared
+        if p is not None and p[0] == k:
+            return p[1:]
+        t = k * self.ts
+        r = np.atleast_1d(np.asarray(self.reference(t), float))
+        return t, r, self.target(r)
+
+    def prepare(self, k: int) -> None:
+        """Compute ahead what :meth:`step` at instant k needs that does not depend on the
+        measurement (the reference and its target), so that the step itself, between a plant
+        state and its command, has less to do. The Zenoh loop calls it once a command has left,
+        while it waits for the next state. ``reference`` must be a function of t alone (it is)."""
+        self._prepared = (k, *self._request(k))
+
     def step(self, k: int, x_p, v_measured=None) -> np.ndarray:
         """One period: returns the command u(k) for the measured x_p(k).
 
@@ -97,9 +115,7 @@ class ControlLoop:
         from ours only if ours was lost, late or rejected); the state x = (x_p, v) uses it.
         """
         x_p = self.measure(x_p, v_measured)
-        t = k * self.ts
-        r = np.atleast_1d(np.asarray(self.reference(t), float))
-        tgt = self.target(r)
+        t, r, tgt = self._request(k)
         key = tuple(r.tolist())
         if key != self._last_request:
             self._last_request = key
@@ -167,21 +183,44 @@ class _Stepper:
         self.ks: list = []
         self.last: Observation | None = None
         self._prev: tuple | None = None           # (observation, command) of the last step
+        self._pending: tuple | None = None        # the same, until after() has booked it
+        self._prepare = getattr(loop, "prepare", None)
 
     def __call__(self, obs: Observation):
+        """The command for ``obs`` (None at instant ``steps``). Only the step itself runs here;
+        the bookkeeping of the step before (monitor, trace) runs first if :meth:`after` has not."""
+        if self._pending is not None:
+            self.after()
+        self.last = obs
+        if obs.k >= self.steps:
+            self._check(obs)
+            self._prev = None
+            return None
+        u = self.loop.step(obs.k, obs.x_p, obs.u_held)
+        self._pending = (obs, u)
+        return u
+
+    def after(self) -> None:
+        """The bookkeeping of the last step, done once its command has left (a plant port that
+        publishes commands calls it then; otherwise the next call does): the monitor's check of
+        the prediction before it, the trace, and the next step's reference and target."""
+        pending, self._pending = self._pending, None
+        if pending is None:
+            return
+        obs, u = pending
+        self._check(obs)
+        self.xs.append(obs.x_p)
+        self.ks.append(obs.k)
+        self._prev = pending
+        if self._prepare is not None and obs.k + 1 < self.steps:
+            self._prepare(obs.k + 1)
+
+    def _check(self, obs: Observation) -> None:
+        """The monitor's check of the one-step prediction from the step before to ``obs``."""
         prev = self._prev
         if prev is not None and self.monitor is not None and obs.k == prev[0].k + 1:
             held = prev[1] if obs.u_held is None else obs.u_held
             self.monitor.update(prev[0].k, prev[0].x_p, held, obs.x_p)
-        self.last = obs
-        if obs.k >= self.steps:
-            self._prev = None
-            return None
-        self.xs.append(obs.x_p)
-        self.ks.append(obs.k)
-        u = self.loop.step(obs.k, obs.x_p, obs.u_held)
-        self._prev = (obs, u)
-        return u
 
 
 def drive(loop: ControlLoop, plant: PlantPort, loop_id: str, steps: int, monitor=None) -> dict:
@@ -203,6 +242,7 @@ def drive(loop: ControlLoop, plant: PlantPort, loop_id: str, steps: int, monitor
         while u is not None:
             obs = as_observation(plant.apply(loop_id, obs.k, u))
             u = stepper(obs)
+    stepper.after()
     ks, obs = stepper.ks, stepper.last
     return {
         "t": np.array(ks) * loop.ts,

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import queue
 import threading
 import time
@@ -21,7 +22,7 @@ from protocol import (
     ActuatorDeclaration, BenchReport, ContractAck, ContractAcceptance, ErrorCode, ErrorReply, ErrorSetReply,
     ErrorSetRequest, Keys, LoopStart, PlantState, ProtocolError, content_hash, decode, encode,
 )
-from protocol.codec import encode_command
+from protocol.codec import decode_state, encode_command
 from protocol.auth import command_tag, request_tag, state_tag, tag_ok
 from protocol.messages import DEFAULT_CONTROLLER_ID, ContractQuery, SwitchBoundsReply, SwitchBoundsRequest
 
@@ -36,6 +37,14 @@ __all__ = ["ActuatorLost", "ActuatorUnavailable", "RemoteError", "BenchProtocolE
 #: A query without a reply is retried this many times, waiting BACKOFF * 2**i between attempts.
 RETRIES = 3
 BACKOFF = 0.2
+
+#: How long a lockstep loop busy-polls for the next plant state after each command (seconds);
+#: after that it polls every POLL_SLEEP. See :class:`ZenohBench` (``busy_poll``).
+BUSY_POLL = 0.005
+POLL_SLEEP = 0.0005
+#: The lockstep loop's state channel: a FIFO, so that a flood of other peers' states holds up
+#: their own link (Zenoh's receive thread waits) instead of pushing the bench's state out.
+POLL_CHANNEL = 1024
 
 log = logging.getLogger("controller_node")
 
@@ -252,10 +261,11 @@ class ZenohActuatorPort:
 class _Run:
     """A lockstep loop that :meth:`ZenohBench.run_lockstep` steps in the state callback."""
 
-    __slots__ = ("loop_id", "handler", "k", "progress", "done", "error")
+    __slots__ = ("loop_id", "handler", "after", "k", "progress", "done", "error")
 
     def __init__(self, loop_id: str, handler, k: int):
         self.loop_id, self.handler, self.k = loop_id, handler, k
+        self.after = getattr(handler, "after", None)   # bookkeeping once a command has left
         self.progress = time.monotonic()      # when the last fresh state arrived
         self.done = threading.Event()
         self.error: BaseException | None = None
@@ -272,14 +282,26 @@ class ZenohBench:
     state is for k + 1 exactly; in real time (the bench says which in its first state) for any
     instant above k, the newest one being used. A genuine state that breaks them raises
     :class:`BenchProtocolError`: the run stops with a non-zero exit, never quietly.
+
+    ``busy_poll`` (seconds, default :data:`BUSY_POLL`): a lockstep loop (:meth:`run_lockstep`)
+    reads the plant states from a Zenoh FIFO channel in the calling thread, and for this long
+    after each command it polls without sleeping (``os.sched_yield`` between polls, so that any
+    other runnable thread still gets the core). On this machine (a VM) a core that idles for
+    even 300 us comes back with cold caches: the same step then costs 5x as long (measured in
+    benchmarks/bench_latency.py, section ``latency``). The cost is one core kept busy while a
+    lockstep loop waits for its bench. 0 turns polling off: the loop then steps in Zenoh's
+    receive callback and the core sleeps between states.
     """
 
     def __init__(self, session: "zenoh.Session", keys: Keys, timeout: float = 5.0, watch: ActuatorWatch | None = None,
-                 busy_wait: float = 30.0):
+                 busy_wait: float = 30.0, busy_poll: float = BUSY_POLL):
+        if not (isinstance(busy_poll, (int, float)) and math.isfinite(busy_poll) and 0 <= busy_poll <= 60):
+            raise ValueError(f"busy_poll must be a number of seconds in [0, 60], got {busy_poll!r}")
         self.session, self.keys, self.timeout = session, keys, timeout
         self.watch = watch
         #: how long :meth:`reset` waits while another controller's loop holds the bench
         self.busy_wait = busy_wait
+        self.busy_poll = float(busy_poll)
         self._states: "queue.Queue[PlantState]" = queue.Queue(maxsize=1024)
         self.dropped = 0
         self.forged = 0
@@ -304,7 +326,7 @@ class ZenohBench:
         data = sample.payload.to_bytes()
         tap("controller", "sub-in", sample.key_expr, data)
         try:
-            st = decode(data, PlantState)
+            st = decode_state(data)            # = decode(data, PlantState)
         except ProtocolError:
             self.dropped += 1
             return
@@ -318,9 +340,9 @@ class ZenohBench:
 
     def _step_in_callback(self, st: PlantState) -> None:
         """Lockstep (:meth:`run_lockstep`): the same rules as :meth:`apply`, and the next command
-        computed and published right here, on Zenoh's receive thread. The lock keeps one step at
-        a time (states of other peers can arrive on other threads); the command is published
-        after it is released."""
+        computed and published right here, on the thread that received the state (the poller, or
+        Zenoh's receive thread). The lock keeps one step at a time (states of other peers can
+        arrive on other threads); the command is published after it is released."""
         with self._run_lock:
             run = self._run
             if run is None or run.done.is_set():
@@ -336,8 +358,9 @@ class ZenohBench:
             self._last_state_seq = st.seq
             run.progress = time.monotonic()
             try:
-                u = run.handler(Observation(st.k, st.as_array(), None if st.u_held is None
-                                            else np.array(st.u_held)))
+                # np.array of the lists: st.as_array() (the same) costs more on this path
+                u = run.handler(Observation(st.k, np.array(st.x_p, float), None if st.u_held is None
+                                            else np.array(st.u_held, float)))
                 data = None if u is None else self._command(run.loop_id, st.k, u)
             except BaseException as exc:     # handed to the waiting thread, raised there
                 run.error = exc
@@ -348,14 +371,28 @@ class ZenohBench:
                 run.done.set()
                 return
         self._put(data)
+        if run.after is not None:
+            self._after(run)
+
+    def _after(self, run: "_Run") -> None:
+        """The handler's bookkeeping once its command has left (``handler.after``)."""
+        with self._run_lock:
+            try:
+                run.after()
+            except BaseException as exc:     # handed to the waiting thread, raised there
+                run.error = exc
+                run.done.set()
 
     def run_lockstep(self, loop_id: str, first, handler) -> None:
         """Run a lockstep loop from its first observation (what :meth:`reset` returned, as an
         :class:`~controller_node.loop.Observation`): ``handler(obs)`` gives the command for
-        obs.k, or None to stop. The first command is computed here; every later one in the
-        state subscriber's callback, as each state arrives. This thread only waits: for the end,
-        or raises what :meth:`apply` would (ActuatorLost, ActuatorUnavailable after ``timeout``
-        without a fresh state, BenchProtocolError) and anything the handler raised."""
+        obs.k, or None to stop; ``handler.after()``, if it has one, is called once each command
+        has left (bookkeeping off the latency path). The first command is computed here; every
+        later one as its state arrives: with ``busy_poll``, in this thread, which polls the
+        states' channel (:meth:`_poll`); without, in the state subscriber's callback, while this
+        thread waits. Either way it raises what :meth:`apply` would (ActuatorLost,
+        ActuatorUnavailable after ``timeout`` without a fresh state, BenchProtocolError) and
+        anything the handler raised."""
         if self.realtime is not False:
             raise ValueError("run_lockstep needs a lockstep bench (reset first)")
         u = handler(first)
@@ -363,30 +400,75 @@ class ZenohBench:
             return
         run = _Run(loop_id, handler, first.k)
         data = self._command(loop_id, first.k, u)
+        polled = None
+        if self.busy_poll > 0:
+            # the states go to a channel that this thread polls; the callback subscriber is
+            # undeclared meanwhile (a Python callback would have to take the GIL from the poller),
+            # after the channel is declared, so that the bench's route to this session never lapses
+            polled = self.session.declare_subscriber(self.keys.plant_state, zenoh.handlers.FifoChannel(POLL_CHANNEL))
+            self._sub.undeclare()
         with self._run_lock:
             while not self._states.empty():
                 self._states.get_nowait()
             self._run = run
         try:
             self._put(data)
-            while not run.done.wait(0.05):
-                self._check_alive()
-                if time.monotonic() - run.progress > self.timeout:
-                    with self._run_lock:
-                        if run.done.is_set():
-                            break
-                        run.done.set()
-                        k = run.k
-                    raise ActuatorUnavailable(f"no plant state after k = {k} within {self.timeout:g} s")
+            if run.after is not None:
+                self._after(run)
+            if polled is not None:
+                self._poll(run, polled)
+            else:
+                while not run.done.wait(0.05):
+                    self._idle_checks(run)
         finally:
             with self._run_lock:
                 run.done.set()
                 self._run = None
+            if polled is not None:
+                self._sub = self.session.declare_subscriber(self.keys.plant_state, self._on_state)
+                polled.undeclare()
         if run.error is not None:
             raise run.error
 
+    def _poll(self, run: _Run, sub) -> None:
+        """:meth:`run_lockstep`'s loop with ``busy_poll``: each state from the channel is handled
+        here as :meth:`_on_state` handles it in the callback (same checks, same step); between
+        states the thread spins for ``busy_poll`` seconds after the last fresh one, then sleeps
+        POLL_SLEEP before each poll. The liveliness and timeout checks (and whether to spin) run
+        every 256 empty polls."""
+        try_recv, on_state, spin, yield_ = sub.try_recv, self._on_state, self.busy_poll, os.sched_yield
+        empty, spinning = 0, True
+        while not run.done.is_set():
+            sample = try_recv()
+            if sample is not None:
+                on_state(sample)
+                spinning = True
+                continue
+            empty += 1
+            if not empty & 255:
+                if self._idle_checks(run):
+                    return
+                spinning = time.monotonic() - run.progress <= spin
+            if spinning:
+                yield_()
+            else:
+                time.sleep(POLL_SLEEP)
+
+    def _idle_checks(self, run: _Run) -> bool:
+        """Between states of a lockstep run: raise ActuatorLost, or ActuatorUnavailable once
+        ``timeout`` has passed without a fresh state; True if the run has just ended."""
+        self._check_alive()
+        if time.monotonic() - run.progress > self.timeout:
+            with self._run_lock:
+                if run.done.is_set():
+                    return True
+                run.done.set()
+                k = run.k
+            raise ActuatorUnavailable(f"no plant state after k = {k} within {self.timeout:g} s")
+        return False
+
     def _command(self, loop_id: str, k: int, u) -> bytes:
-        u = np.asarray(u, float).tolist()
+        u = u.tolist() if type(u) is np.ndarray and u.dtype == np.float64 else np.asarray(u, float).tolist()
         auth = None if self._key is None else command_tag(self._key, loop_id, self._seq, k, u)
         data = encode_command(loop_id, self._seq, k, u, auth)   # = encode(Command(...)), checked
         self._seq += 1

@@ -67,6 +67,21 @@ def add_zenoh_args(p: argparse.ArgumentParser, connect_example: str = "tcp/127.0
     p.add_argument("--id", default="steering", help="the actuator's id in the key expressions (default: steering)")
 
 
+def add_busy_poll_arg(p: argparse.ArgumentParser, waits_for: str) -> None:
+    """--busy-poll-ms: how long a lockstep loop polls without sleeping for ``waits_for``."""
+    p.add_argument("--busy-poll-ms", type=number_arg(positive=False), default=5.0, metavar="MS",
+                   help=f"in a lockstep loop, poll for {waits_for} without sleeping for this long (ms, at most "
+                        "60000; 0: sleep in Zenoh's callback instead). Keeps a core busy while the loop runs; "
+                        "a core that idles between two messages wakes up slow and with cold caches (default 5)")
+
+
+def busy_poll_seconds(args) -> float:
+    """``--busy-poll-ms`` in seconds, checked."""
+    if args.busy_poll_ms > 60000:
+        raise ConfigError(f"--busy-poll-ms: at most 60000 (one minute), got {args.busy_poll_ms:g}")
+    return args.busy_poll_ms / 1000.0
+
+
 _blas_limits = None   # the threadpoolctl limiter, kept for the life of the process
 
 

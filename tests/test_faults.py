@@ -15,6 +15,7 @@ import time
 
 import numpy as np
 import pytest
+import zenoh
 
 from casestudy.demo import free_port, start_actuator, stop
 from controller_node.monitor import ContractMonitor
@@ -23,6 +24,7 @@ from controller_node.plant import load_case
 from controller_node.remote import ActuatorUnavailable, BenchProtocolError, RemoteError, ZenohActuatorPort, ZenohBench
 from protocol import Command, ContractAck, Keys, LoopStart, PlantState, decode, encode
 from protocol.auth import command_tag, new_session_key, request_tag, state_tag, tag_ok
+from protocol.session import make_config
 
 from helpers import ACTUATOR, CASE, ROOT, ControllerSession, actuator, controller, wait_alive, zenoh_session  # noqa: F401
 from helpers import ask as ask_bytes, genuine_state
@@ -557,12 +559,15 @@ def test_contract_monitor_unit():
     assert mon.breaches == 1 and mon.first_breach_k == 1
 
 
-def test_lockstep_loop_stepped_in_the_callback_keeps_every_rule():
-    """ZenohBench.run_lockstep (what drive uses on a lockstep bench) computes each command in the
-    state callback: against a fake bench, forged and replayed states are dropped and counted, a
+@pytest.mark.parametrize("busy_poll", [0.005, 0.0], ids=["polled", "callback"])
+def test_lockstep_loop_stepped_in_the_callback_keeps_every_rule(busy_poll):
+    """ZenohBench.run_lockstep (what drive uses on a lockstep bench) computes each command as its
+    state arrives, in the polling thread (busy_poll, the default) or in the state callback
+    (busy_poll=0): against a fake bench, forged and replayed states are dropped and counted, a
     genuine state that skips an instant stops the run (BenchProtocolError), silence is
-    ActuatorUnavailable, an error of the step is raised in the waiting thread, and a full run
-    gives one command per instant with strictly increasing sequence numbers."""
+    ActuatorUnavailable, an error of the step (or of its after()) is raised to the caller, a full
+    run gives one command per instant with strictly increasing sequence numbers, after() follows
+    every command, and afterwards the bench takes states in its callback again (apply works)."""
     import zenoh
 
     from controller_node.loop import Observation
@@ -604,21 +609,29 @@ def test_lockstep_loop_stepped_in_the_callback_keeps_every_rule():
 
     qbl = fake.declare_queryable(KEYS.bench_reset, on_reset)
     csub = fake.declare_subscriber(KEYS.command, on_command)
-    zb = ZenohBench(ctl, KEYS, timeout=1)
+    zb = ZenohBench(ctl, KEYS, timeout=1, busy_poll=busy_poll)
     zb.bind("controller", key)
     time.sleep(1.0)
+    booked = []
 
-    def run(steps, fail_at=None):
+    def run(steps, fail_at=None, after_fails_at=None):
         seen = []
 
-        def handler(obs: Observation):
-            seen.append(obs.k)
-            if obs.k == fail_at:
-                raise ValueError("plant state must be 2 finite numbers")
-            return None if obs.k >= steps else np.array([0.0])
+        class Handler:
+            def __call__(self, obs: Observation):
+                seen.append(obs.k)
+                if obs.k == fail_at:
+                    raise ValueError("plant state must be 2 finite numbers")
+                return None if obs.k >= steps else np.array([0.0])
+
+            def after(self):
+                booked.append((seen[-1], len(commands)))
+                if seen[-1] == after_fails_at:
+                    raise RuntimeError("bookkeeping failed")
 
         first = zb.reset("L")
-        zb.run_lockstep("L", Observation(first.k, first.as_array(), None), handler)
+        booked.clear()
+        zb.run_lockstep("L", Observation(first.k, first.as_array(), None), Handler())
         return seen
 
     try:
@@ -630,6 +643,7 @@ def test_lockstep_loop_stepped_in_the_callback_keeps_every_rule():
             time.sleep(0.1)
             assert [k for _, k in commands] == list(range(8))
             assert all(b[0] > a[0] for a, b in zip(commands, commands[1:]))
+            assert [k for k, _ in booked] == list(range(8))      # after() once per command sent
             if mode == "noise":
                 assert zb.forged - forged0 >= 16 and zb.dropped >= 8
         plan["mode"] = "skip"
@@ -643,7 +657,133 @@ def test_lockstep_loop_stepped_in_the_callback_keeps_every_rule():
         plan["mode"] = "ok"
         with pytest.raises(ValueError, match="finite"):
             run(8, fail_at=4)
+        with pytest.raises(RuntimeError, match="bookkeeping"):
+            run(8, after_fails_at=3)
         assert run(3) == [0, 1, 2, 3]                 # and the bench is usable again
+        first = zb.reset("L")                         # the callback subscriber is back: apply works
+        assert zb.apply("L", first.k, np.array([0.0])).k == 1
+    finally:
+        zb.close()
+        csub.undeclare()
+        qbl.undeclare()
+        pub.undeclare()
+        ctl.close()
+        fake.close()
+
+
+def test_busy_polling_changes_no_command(actuator):
+    """Busy polling (``--busy-poll-ms``, both nodes) is only about when a thread looks for the next
+    message: the same lockstep loop, polled on both sides, on one side or on none, gives the same
+    commands bit for bit, the bench applies every one (no stale, no missing, no breach), and its
+    latency is measured in every case."""
+    from controller_node.loop import ControlLoop, drive
+    from controller_node.mpc import MPC
+    from protocol.session import wait_for_liveliness
+
+    case = load_case(CASE)
+    model = case.plant.sampled(case.ts).incremental()
+    runs = {}
+    for bench_ms in (5, 0):
+        _, port = actuator("--busy-poll-ms", str(bench_ms))
+        s = zenoh_session(port)
+        try:
+            assert wait_for_liveliness(s, KEYS.liveliness, 10)
+            p = ZenohActuatorPort(s, KEYS, timeout=5)
+            neg = negotiate(p, model, case.y_max, case.u_max, case.du_max_list[2])
+            p.accept(neg.contract)
+            mpc = MPC(neg.constraints, neg.rci.C, case.Q, case.R, case.horizon)
+            for ctl_poll in (0.005, 0.0):
+                zb = ZenohBench(s, KEYS, timeout=5, busy_poll=ctl_poll)
+                zb.bind(p.controller_id, p.session_key)
+                loop = ControlLoop(mpc, model, case.reference, case.ref_index, neg.contract.u_lo, neg.contract.u_hi,
+                                   case.ts)
+                lid = f"poll-{bench_ms}-{int(ctl_poll * 1000)}"
+                trace = drive(loop, zb, lid, 40)
+                rep = zb.report(lid)
+                zb.close()
+                assert rep.steps == 40 and rep.stale_commands == 0 and rep.missing_commands == 0
+                assert rep.contract_breaches == 0 and rep.violations == 0 and rep.latency_median > 0
+                runs[(bench_ms, ctl_poll)] = trace["u"]
+        finally:
+            s.close()
+    first = next(iter(runs.values()))
+    assert first.shape == (40, 1) and np.ptp(first) > 0           # the loop did move the command
+    for key, u in runs.items():
+        assert np.array_equal(u, first), key
+
+
+def test_bench_command_reader_ends_with_the_service():
+    """The bench's command reader (a thread on a Zenoh FIFO channel) ends when the service is
+    closed, and a command it cannot use (malformed, foreign) does not end it."""
+    from actuator_node.bench import load_bench_case
+    from actuator_node.model import load_actuator
+    from actuator_node.service import ActuatorService
+
+    port = free_port()
+    s = zenoh.open(make_config(None, [f"tcp/127.0.0.1:{port}"], None))
+    peer = zenoh_session(port)
+    svc = ActuatorService(s, KEYS, load_actuator(ACTUATOR), load_bench_case(CASE))
+    try:
+        reader = svc._command_reader
+        assert reader.is_alive()
+        time.sleep(0.5)
+        for payload in (b"\xc1", b"", encode(Command(loop_id="x", seq=1, k=0, u=[0.0]))):
+            peer.put(KEYS.command, payload)
+        time.sleep(0.3)
+        assert reader.is_alive() and svc.counters["errors"] >= 1
+    finally:
+        svc.close()
+        peer.close()
+        s.close()
+    assert not reader.is_alive()
+
+
+def test_polling_sleeps_once_the_bench_is_slow():
+    """busy_poll bounds the spinning: against a bench that answers each command after 40 ms, a
+    loop with busy_poll = 2 ms spends most of its wall time asleep (its thread's CPU time stays
+    well below the wall time), and still runs every step."""
+    from controller_node.loop import Observation
+
+    port = free_port()
+    key = new_session_key()
+    fake = zenoh.open(make_config(None, [f"tcp/127.0.0.1:{port}"], None))
+    ctl = zenoh_session(port)
+    pub = fake.declare_publisher(KEYS.plant_state, congestion_control=zenoh.CongestionControl.BLOCK)
+    seq = [100]
+
+    def state(k):
+        seq[0] += 1
+        m = {"loop_id": "S", "seq": seq[0], "k": k, "t": 0.1 * k, "x_p": [0.0, 0.0], "u_held": [0.0]}
+        m["auth"] = state_tag(key, "S", m["seq"], k, m["t"], m["x_p"], m["u_held"])
+        return encode(PlantState(**m))
+
+    def on_reset(q):
+        with q:
+            q.reply(q.key_expr, encode(PlantState(loop_id="S", seq=100, k=0, t=0.0, x_p=[0.0, 0.0], realtime=False,
+                                                  auth=state_tag(key, "S", 100, 0, 0.0, [0.0, 0.0], None))))
+
+    def on_command(sample):
+        cmd = decode(sample.payload.to_bytes(), Command)
+        threading.Timer(0.04, lambda: pub.put(state(cmd.k + 1))).start()
+
+    qbl = fake.declare_queryable(KEYS.bench_reset, on_reset)
+    csub = fake.declare_subscriber(KEYS.command, on_command)
+    zb = ZenohBench(ctl, KEYS, timeout=2, busy_poll=0.002)
+    zb.bind("controller", key)
+    time.sleep(1.0)
+    try:
+        seen = []
+
+        def handler(obs):
+            seen.append(obs.k)
+            return None if obs.k >= 10 else np.array([0.0])
+
+        first = zb.reset("S")
+        wall, cpu = time.monotonic(), time.thread_time()
+        zb.run_lockstep("S", Observation(first.k, first.as_array(), None), handler)
+        wall, cpu = time.monotonic() - wall, time.thread_time() - cpu
+        assert seen == list(range(11))
+        assert wall > 0.3 and cpu < 0.5 * wall, (cpu, wall)
     finally:
         zb.close()
         csub.undeclare()
