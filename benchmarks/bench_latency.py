@@ -13,6 +13,8 @@
   at most 2x the floor. The rounds interleave the ping-pongs and the loops (all processes stay
   up), so that they see the same machine state. Also printed: the same ping-pong with a hand-off to each side's main
   thread (a queue), the way the loop ran before it stepped in the subscriber callback.
+* one ControlLoop.step in this process, back to back, after spinning 300 us and after sleeping
+  300 us: what a core that sleeps between two messages costs (why both nodes busy-poll).
 * real-time loop: the same contract on a ``--realtime`` bench (T_s = 0.3 s on the wall clock),
   ``--rt-steps`` steps; its deadline misses (BenchReport.deadline_misses) and missing commands.
 """
@@ -49,16 +51,20 @@ elif sys.argv[3] == "poll":        # a thread polls a FIFO channel, as both node
     sub = s.declare_subscriber(sys.argv[4] + "/ping", zenoh.handlers.FifoChannel(64))
     def echo():
         h, until = sub.handler, 0.0
-        while True:
-            sample = h.try_recv()
-            if sample is None:
-                if time.monotonic() < until:
-                    os.sched_yield()
-                    continue
-                sample = h.recv()
-            pub.put(sample.payload.to_bytes())
-            until = time.monotonic() + 0.005
-    threading.Thread(target=echo, daemon=True).start()
+        try:
+            while True:
+                sample = h.try_recv()
+                if sample is None:
+                    if time.monotonic() < until:
+                        os.sched_yield()
+                        continue
+                    sample = h.recv()
+                pub.put(sample.payload.to_bytes())
+                until = time.monotonic() + 0.005
+        except zenoh.ZError:           # undeclared (below): done
+            pass
+    poller = threading.Thread(target=echo, daemon=True)
+    poller.start()
 else:                              # hand each ping to the main thread, which echoes it
     q = queue.SimpleQueue()
     sub = s.declare_subscriber(sys.argv[4] + "/ping", lambda sample: q.put(sample.payload.to_bytes()))
@@ -68,6 +74,11 @@ else:                              # hand each ping to the main thread, which ec
     threading.Thread(target=echo, daemon=True).start()
 print("serving", flush=True)
 sys.stdin.read()
+# the poller must not be blocked in recv() when the interpreter finalizes (glibc aborts it there)
+sub.undeclare()
+if sys.argv[3] == "poll":
+    poller.join(5)
+s.close()
 '''
 
 PAYLOAD = bytes(220)          # about a plant state of the vehicle case with its tag
@@ -203,6 +214,45 @@ class Loops:
         stop(self.act)
 
 
+def cold_step(steps: int = 300, gap: float = 300e-6) -> dict[str, float]:
+    """Median time of one ControlLoop.step (vehicle case, 0.3 degree contract, in this process)
+    after ``gap`` seconds of sleeping, of spinning, and of nothing between the steps: what a
+    core that sleeps between two messages costs the next step."""
+    from actuator_node.model import load_actuator
+    from actuator_node.port import LocalActuatorPort
+    from controller_node.loop import ControlLoop
+    from controller_node.mpc import MPC
+    from controller_node.negotiation import negotiate
+    from controller_node.plant import load_case
+
+    case = load_case(ROOT / "cases" / "vehicle_steering.toml")
+    model = case.plant.sampled(case.ts).incremental()
+    neg = negotiate(LocalActuatorPort(load_actuator(ROOT / "cases" / "steering_actuator.toml")), model,
+                    case.y_max, case.u_max, case.du_max_list[2])
+    mpc = MPC(neg.constraints, neg.rci.C, case.Q, case.R, case.horizon)
+    A, B = model.sampled.plant.A, model.sampled.plant.B
+    out = {}
+    for mode in ("warm", "sleep", "spin"):
+        times, loop, x = [], None, None
+        for k in range(steps):
+            if k % 34 == 0:
+                loop = ControlLoop(mpc, model, case.reference, case.ref_index, neg.contract.u_lo,
+                                   neg.contract.u_hi, case.ts)
+                x = np.zeros(A.shape[0])
+            if mode == "sleep":
+                time.sleep(gap)
+            elif mode == "spin":
+                end = time.perf_counter() + gap
+                while time.perf_counter() < end:
+                    pass
+            t = time.perf_counter()
+            u = loop.step(k % 34, x, loop.v.copy())
+            times.append(time.perf_counter() - t)
+            x = A @ x + B @ u
+        out[mode] = statistics.median(times)
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rounds", type=int, default=10, help="rounds of: pings of each kind, then one loop")
@@ -249,6 +299,10 @@ def main(argv=None) -> int:
     print(f"  lockstep / ping-pong with a polling echo: median {l_med / q_med:.2f}x, p99 {l_p99 / q_p99:.2f}x")
     print("  (loop: the median over the loops of each loop's median and of each loop's p99; busy polling keeps a "
           "core busy while a loop runs, see --busy-poll-ms)")
+    cs = cold_step()
+    print(f"  one ControlLoop.step in one process: {cs['warm'] * 1e6:.0f} us back to back, "
+          f"{cs['spin'] * 1e6:.0f} us after spinning 300 us, {cs['sleep'] * 1e6:.0f} us after sleeping 300 us "
+          f"({cs['sleep'] / cs['spin']:.1f}x: what busy polling saves each step)")
     rt = Loops(realtime=True)
     try:
         r = rt.run(1, args.rt_steps)[0]

@@ -425,8 +425,11 @@ class ZenohBench:
                 run.done.set()
                 self._run = None
             if polled is not None:
-                self._sub = self.session.declare_subscriber(self.keys.plant_state, self._on_state)
-                polled.undeclare()
+                try:
+                    self._sub = self.session.declare_subscriber(self.keys.plant_state, self._on_state)
+                    polled.undeclare()
+                except Exception as exc:     # a closed session: the next reset or apply says so
+                    log.warning("could not restore the plant-state subscriber: %s", exc)
         if run.error is not None:
             raise run.error
 
