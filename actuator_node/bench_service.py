@@ -21,21 +21,16 @@ from protocol import (
     MAX_PAYLOAD_BYTES, BenchReport, Command, ErrorCode, LoopStart, PlantState, ProtocolError, decode,
 )
 from protocol.auth import command_tag, new_session_key, request_tag, tag_ok
+from protocol.cli import BUSY_POLL, checked_busy_poll
 from protocol.codec import encode_state
 from protocol.tap import tap
 
 from .bench_loop import BenchLoop, Session
 
-__all__ = ["BUSY_POLL", "BenchQueryables", "LOOPS_KEPT", "LOOP_IDLE_SECONDS", "SESSIONS_KEPT"]
+__all__ = ["BenchQueryables", "LOOPS_KEPT", "LOOP_IDLE_SECONDS", "SESSIONS_KEPT"]
 
 log = logging.getLogger("actuator_node")
 
-#: How long the lockstep bench busy-polls for the owner's next command after each state it
-#: publishes (seconds; ``actuator-node serve --busy-poll-ms``). On this machine (a VM) a core
-#: that idles between two messages comes back with cold caches and a slow wake-up; polling keeps
-#: it warm at the cost of one busy core while a lockstep loop runs (benchmarks/bench_latency.py).
-#: The real-time bench never polls: its commands wait for the next tick anyway.
-BUSY_POLL = 0.005
 #: The command channel: a FIFO, so that a flood holds up its sender's link (Zenoh's receive
 #: thread waits) rather than pushing the owner's command out
 COMMAND_CHANNEL = 1024
@@ -52,8 +47,7 @@ class BenchQueryables:
         """The bench's entities on session ``s`` (keys ``k``): reset and report queryables, the
         command subscriber (a channel that the thread ``bench-commands`` reads), the watch on
         controllers' tokens; and the real-time ticker. Undeclaring the subscriber ends the reader."""
-        if not (isinstance(busy_poll, (int, float)) and 0 <= busy_poll <= 60):
-            raise ValueError(f"busy_poll must be a number of seconds in [0, 60], got {busy_poll!r}")
+        busy_poll = checked_busy_poll(busy_poll)      # the real-time bench never polls (its ticks wait)
         commands = s.declare_subscriber(k.command, zenoh.handlers.FifoChannel(COMMAND_CHANNEL))
         entities = [
             s.declare_queryable(k.bench_reset, self._guard(self._on_reset)),
@@ -62,7 +56,7 @@ class BenchQueryables:
             s.liveliness().declare_subscriber(k.any_controller_liveliness, self._on_controller_liveliness),
         ]
         self._command_reader = threading.Thread(target=self._read_commands,
-                                                args=(commands.handler, 0.0 if realtime else float(busy_poll)),
+                                                args=(commands.handler, 0.0 if realtime else busy_poll),
                                                 name="bench-commands", daemon=True)
         self._command_reader.start()
         if realtime:

@@ -33,13 +33,13 @@ import zenoh
 
 from protocol import ContractAck, ErrorCode, Keys, ProtocolError, content_hash, decode, encode
 from protocol.composition import Composition, CompositeAcceptance
-from protocol.cli import busy_poll_seconds
+from protocol.cli import BUSY_POLL, busy_poll_seconds
 from protocol.config import ConfigError
 from protocol.messages import DEFAULT_CONTROLLER_ID, ContractQuery
 
 from .bench import BenchCase
 from .bench_loop import Session
-from .bench_service import BUSY_POLL, BenchQueryables
+from .bench_service import BenchQueryables
 from .model import ActuatorModel
 from .plumbing import QueryPlumbing, serve_until_stopped
 

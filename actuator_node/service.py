@@ -55,7 +55,7 @@ from protocol import (
     ProtocolError, decode, encode,
 )
 from protocol.auth import issuer_tag, tag_ok
-from protocol.cli import busy_poll_seconds
+from protocol.cli import BUSY_POLL, busy_poll_seconds
 from protocol.config import ConfigError
 from protocol.contract_store import (
     CONTRACT_FILE, ContractMismatch, clean_temp, contract_file, fingerprint, load_contract, save_contract,
@@ -64,7 +64,7 @@ from protocol.messages import DEFAULT_CONTROLLER_ID, ContractQuery, Offer, Switc
 
 from .bench import BenchCase
 from .bench_loop import BenchLoop, Session
-from .bench_service import BUSY_POLL, LOOP_IDLE_SECONDS, LOOPS_KEPT, SESSIONS_KEPT, BenchQueryables  # noqa: F401 (re-exported)
+from .bench_service import LOOP_IDLE_SECONDS, LOOPS_KEPT, SESSIONS_KEPT, BenchQueryables  # noqa: F401 (re-exported)
 from .disclosure import Disclosure
 from .error_sets import MAX_HORIZON, ROUNDOFF_INFLATION, TAIL_ABS_TOL, TAIL_REL_TOL, check_request, error_gains
 from .intersample import intersample_bounds, intersample_gains

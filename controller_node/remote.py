@@ -22,6 +22,7 @@ from protocol import (
     ActuatorDeclaration, BenchReport, ContractAck, ContractAcceptance, ErrorCode, ErrorReply, ErrorSetReply,
     ErrorSetRequest, Keys, LoopStart, PlantState, ProtocolError, content_hash, decode, encode,
 )
+from protocol.cli import BUSY_POLL, checked_busy_poll
 from protocol.codec import decode_state, encode_command
 from protocol.auth import command_tag, request_tag, state_tag, tag_ok
 from protocol.messages import DEFAULT_CONTROLLER_ID, ContractQuery, SwitchBoundsReply, SwitchBoundsRequest
@@ -38,9 +39,7 @@ __all__ = ["ActuatorLost", "ActuatorUnavailable", "RemoteError", "BenchProtocolE
 RETRIES = 3
 BACKOFF = 0.2
 
-#: How long a lockstep loop busy-polls for the next plant state after each command (seconds);
-#: after that it polls every POLL_SLEEP. See :class:`ZenohBench` (``busy_poll``).
-BUSY_POLL = 0.005
+#: After busy_poll (protocol.cli.BUSY_POLL by default) a lockstep loop polls every POLL_SLEEP.
 POLL_SLEEP = 0.0005
 #: The lockstep loop's state channel: a FIFO, so that a flood of other peers' states holds up
 #: their own link (Zenoh's receive thread waits) instead of pushing the bench's state out.
@@ -283,7 +282,7 @@ class ZenohBench:
     instant above k, the newest one being used. A genuine state that breaks them raises
     :class:`BenchProtocolError`: the run stops with a non-zero exit, never quietly.
 
-    ``busy_poll`` (seconds, default :data:`BUSY_POLL`): a lockstep loop (:meth:`run_lockstep`)
+    ``busy_poll`` (seconds, default :data:`protocol.cli.BUSY_POLL`): a lockstep loop (:meth:`run_lockstep`)
     reads the plant states from a Zenoh FIFO channel in the calling thread, and for this long
     after each command it polls without sleeping (``os.sched_yield`` between polls, so that any
     other runnable thread still gets the core). On this machine (a VM) a core that idles for
@@ -295,13 +294,11 @@ class ZenohBench:
 
     def __init__(self, session: "zenoh.Session", keys: Keys, timeout: float = 5.0, watch: ActuatorWatch | None = None,
                  busy_wait: float = 30.0, busy_poll: float = BUSY_POLL):
-        if not (isinstance(busy_poll, (int, float)) and math.isfinite(busy_poll) and 0 <= busy_poll <= 60):
-            raise ValueError(f"busy_poll must be a number of seconds in [0, 60], got {busy_poll!r}")
         self.session, self.keys, self.timeout = session, keys, timeout
         self.watch = watch
         #: how long :meth:`reset` waits while another controller's loop holds the bench
         self.busy_wait = busy_wait
-        self.busy_poll = float(busy_poll)
+        self.busy_poll = checked_busy_poll(busy_poll)
         self._states: "queue.Queue[PlantState]" = queue.Queue(maxsize=1024)
         self.dropped = 0
         self.forged = 0

@@ -67,18 +67,33 @@ def add_zenoh_args(p: argparse.ArgumentParser, connect_example: str = "tcp/127.0
     p.add_argument("--id", default="steering", help="the actuator's id in the key expressions (default: steering)")
 
 
+#: How long a node in a lockstep loop polls for the other's next message without sleeping, after
+#: each message it sends (seconds; both nodes' ``--busy-poll-ms``). A core that sleeps between two
+#: messages wakes up slowly and with cold caches (benchmarks/bench_latency.py measures it).
+BUSY_POLL = 0.005
+BUSY_POLL_MAX = 60.0
+
+
+def checked_busy_poll(seconds) -> float:
+    """``seconds`` as a busy-poll duration: a number in [0, BUSY_POLL_MAX]; ValueError otherwise."""
+    if not (isinstance(seconds, (int, float)) and 0 <= seconds <= BUSY_POLL_MAX):
+        raise ValueError(f"busy_poll must be a number of seconds in [0, {BUSY_POLL_MAX:g}], got {seconds!r}")
+    return float(seconds)
+
+
 def add_busy_poll_arg(p: argparse.ArgumentParser, waits_for: str) -> None:
     """--busy-poll-ms: how long a lockstep loop polls without sleeping for ``waits_for``."""
-    p.add_argument("--busy-poll-ms", type=number_arg(positive=False), default=5.0, metavar="MS",
+    p.add_argument("--busy-poll-ms", type=number_arg(positive=False), default=BUSY_POLL * 1000, metavar="MS",
                    help=f"in a lockstep loop, poll for {waits_for} without sleeping for this long (ms, at most "
-                        "60000; 0: sleep in Zenoh's callback instead). Keeps a core busy while the loop runs; "
-                        "a core that idles between two messages wakes up slow and with cold caches (default 5)")
+                        f"{BUSY_POLL_MAX * 1000:g}; 0: sleep in between instead). Keeps a core busy while the loop "
+                        f"runs; a core that idles between two messages wakes up slow and with cold caches "
+                        f"(default {BUSY_POLL * 1000:g})")
 
 
 def busy_poll_seconds(args) -> float:
     """``--busy-poll-ms`` in seconds, checked."""
-    if args.busy_poll_ms > 60000:
-        raise ConfigError(f"--busy-poll-ms: at most 60000 (one minute), got {args.busy_poll_ms:g}")
+    if args.busy_poll_ms > BUSY_POLL_MAX * 1000:
+        raise ConfigError(f"--busy-poll-ms: at most {BUSY_POLL_MAX * 1000:g} (one minute), got {args.busy_poll_ms:g}")
     return args.busy_poll_ms / 1000.0
 
 

@@ -248,3 +248,23 @@ def test_rci_bad_flags(kwargs, needle):
 
 def test_rci_missing_case_flag():
     assert_one_line_error(run("controller_node", "rci", "--du-max-deg", "0.3"), "--case")
+
+
+@pytest.mark.parametrize("cmd", [
+    ["actuator_node", "serve", "--actuator", "cases/steering_actuator.toml", "--bench-case", "cases/vehicle_steering.toml"],
+    ["controller_node", "run", "--plant", "cases/vehicle_steering.toml", "--wait", "0.1"],
+], ids=["serve", "run"])
+@pytest.mark.parametrize("value, needle", [("-1", "must be >= 0"), ("70000", "at most 60000"), ("nan", "finite"),
+                                           ("x", "not a number")])
+def test_busy_poll_ms_is_checked_before_anything_runs(cmd, value, needle):
+    """--busy-poll-ms (both nodes): a bad value is one line and status 2, before any session opens."""
+    assert_one_line_error(run(*cmd, "--busy-poll-ms", value), "--busy-poll-ms", needle)
+
+
+def test_checked_busy_poll():
+    from protocol.cli import checked_busy_poll
+
+    assert checked_busy_poll(0) == 0.0 and checked_busy_poll(0.005) == 0.005
+    for bad in (-0.001, 61, float("nan"), "5", None):
+        with pytest.raises(ValueError, match="busy_poll must be a number of seconds"):
+            checked_busy_poll(bad)

@@ -559,6 +559,46 @@ def test_contract_monitor_unit():
     assert mon.breaches == 1 and mon.first_breach_k == 1
 
 
+class _FakeLockstepBench:
+    """A stand-in lockstep bench on a real Zenoh session (127.0.0.1): ``bench/reset`` answers the
+    tagged state at k = 0 of loop ``loop_id``, and each command (decoded) goes to
+    ``on_command(self, cmd)``, which publishes states made by :meth:`state`. ``ctl`` is a
+    controller-side session connected to it."""
+
+    def __init__(self, loop_id: str, key: str, on_command):
+        self.loop_id, self.key, self.seq = loop_id, key, 100
+        port = free_port()
+        self.fake = zenoh.open(make_config(None, [f"tcp/127.0.0.1:{port}"], None))
+        self.ctl = zenoh_session(port)
+        self.pub = self.fake.declare_publisher(KEYS.plant_state, congestion_control=zenoh.CongestionControl.BLOCK)
+        self._entities = [
+            self.fake.declare_queryable(KEYS.bench_reset, self._on_reset),
+            self.fake.declare_subscriber(KEYS.command,
+                                         lambda smp: on_command(self, decode(smp.payload.to_bytes(), Command))),
+        ]
+
+    def state(self, k: int, key: str | None = None, seq: int | None = None) -> bytes:
+        """The state at k (x_p = 0) with the next sequence number (or ``seq``), tagged with ``key``."""
+        self.seq += 1
+        m = {"loop_id": self.loop_id, "seq": self.seq if seq is None else seq, "k": k, "t": 0.1 * k,
+             "x_p": [0.0, 0.0], "u_held": [0.0]}
+        m["auth"] = state_tag(key or self.key, m["loop_id"], m["seq"], k, m["t"], m["x_p"], m["u_held"])
+        return encode(PlantState(**m))
+
+    def _on_reset(self, q) -> None:
+        with q:
+            self.seq = 100
+            q.reply(q.key_expr, encode(PlantState(loop_id=self.loop_id, seq=100, k=0, t=0.0, x_p=[0.0, 0.0],
+                                                  realtime=False,
+                                                  auth=state_tag(self.key, self.loop_id, 100, 0, 0.0, [0.0, 0.0], None))))
+
+    def close(self) -> None:
+        for e in [*self._entities, self.pub]:
+            e.undeclare()
+        self.ctl.close()
+        self.fake.close()
+
+
 @pytest.mark.parametrize("busy_poll", [0.005, 0.0], ids=["polled", "callback"])
 def test_lockstep_loop_stepped_in_the_callback_keeps_every_rule(busy_poll):
     """ZenohBench.run_lockstep (what drive uses on a lockstep bench) computes each command as its
@@ -568,47 +608,26 @@ def test_lockstep_loop_stepped_in_the_callback_keeps_every_rule(busy_poll):
     ActuatorUnavailable, an error of the step (or of its after()) is raised to the caller, a full
     run gives one command per instant with strictly increasing sequence numbers, after() follows
     every command, and afterwards the bench takes states in its callback again (apply works)."""
-    import zenoh
-
     from controller_node.loop import Observation
-    from protocol.session import make_config
 
-    port = free_port()
     key = new_session_key()
-    fake = zenoh.open(make_config(None, [f"tcp/127.0.0.1:{port}"], None))
-    ctl = zenoh_session(port)
-    pub = fake.declare_publisher(KEYS.plant_state, congestion_control=zenoh.CongestionControl.BLOCK)
-    plan = {"mode": "ok", "seq": 100}
+    plan = {"mode": "ok"}
     commands = []
 
-    def state(k, key_=key, seq=None):
-        plan["seq"] += 1
-        m = {"loop_id": "L", "seq": plan["seq"] if seq is None else seq, "k": k, "t": 0.1 * k, "x_p": [0.0, 0.0],
-             "u_held": [0.0]}
-        m["auth"] = state_tag(key_, m["loop_id"], m["seq"], m["k"], m["t"], m["x_p"], m["u_held"])
-        return encode(PlantState(**m))
-
-    def on_reset(q):
-        with q:
-            plan["seq"] = 100
-            q.reply(q.key_expr, encode(PlantState(loop_id="L", seq=100, k=0, t=0.0, x_p=[0.0, 0.0], realtime=False,
-                                                  auth=state_tag(key, "L", 100, 0, 0.0, [0.0, 0.0], None))))
-
-    def on_command(sample):
-        cmd = decode(sample.payload.to_bytes(), Command)
+    def on_command(fb, cmd):
         assert tag_ok(command_tag(key, cmd.loop_id, cmd.seq, cmd.k, cmd.u), cmd.auth)
         commands.append((cmd.seq, cmd.k))
         mode = plan["mode"]
         if mode == "silent" and cmd.k >= 2:
             return
         if mode == "noise":                        # forged, another loop's and a replay first
-            pub.put(state(cmd.k + 1, new_session_key()))
-            pub.put(encode(PlantState(loop_id="L", seq=999, k=cmd.k + 1, t=0.0, x_p=[9.0, 9.0])))
-            pub.put(state(cmd.k, seq=100))
-        pub.put(state(cmd.k + (2 if mode == "skip" and cmd.k == 3 else 1)))
+            fb.pub.put(fb.state(cmd.k + 1, new_session_key()))
+            fb.pub.put(encode(PlantState(loop_id="L", seq=999, k=cmd.k + 1, t=0.0, x_p=[9.0, 9.0])))
+            fb.pub.put(fb.state(cmd.k, seq=100))
+        fb.pub.put(fb.state(cmd.k + (2 if mode == "skip" and cmd.k == 3 else 1)))
 
-    qbl = fake.declare_queryable(KEYS.bench_reset, on_reset)
-    csub = fake.declare_subscriber(KEYS.command, on_command)
+    fb = _FakeLockstepBench("L", key, on_command)
+    ctl = fb.ctl
     zb = ZenohBench(ctl, KEYS, timeout=1, busy_poll=busy_poll)
     zb.bind("controller", key)
     time.sleep(1.0)
@@ -664,11 +683,7 @@ def test_lockstep_loop_stepped_in_the_callback_keeps_every_rule(busy_poll):
         assert zb.apply("L", first.k, np.array([0.0])).k == 1
     finally:
         zb.close()
-        csub.undeclare()
-        qbl.undeclare()
-        pub.undeclare()
-        ctl.close()
-        fake.close()
+        fb.close()
 
 
 def test_busy_polling_changes_no_command(actuator):
@@ -744,30 +759,10 @@ def test_polling_sleeps_once_the_bench_is_slow():
     well below the wall time), and still runs every step."""
     from controller_node.loop import Observation
 
-    port = free_port()
     key = new_session_key()
-    fake = zenoh.open(make_config(None, [f"tcp/127.0.0.1:{port}"], None))
-    ctl = zenoh_session(port)
-    pub = fake.declare_publisher(KEYS.plant_state, congestion_control=zenoh.CongestionControl.BLOCK)
-    seq = [100]
-
-    def state(k):
-        seq[0] += 1
-        m = {"loop_id": "S", "seq": seq[0], "k": k, "t": 0.1 * k, "x_p": [0.0, 0.0], "u_held": [0.0]}
-        m["auth"] = state_tag(key, "S", m["seq"], k, m["t"], m["x_p"], m["u_held"])
-        return encode(PlantState(**m))
-
-    def on_reset(q):
-        with q:
-            q.reply(q.key_expr, encode(PlantState(loop_id="S", seq=100, k=0, t=0.0, x_p=[0.0, 0.0], realtime=False,
-                                                  auth=state_tag(key, "S", 100, 0, 0.0, [0.0, 0.0], None))))
-
-    def on_command(sample):
-        cmd = decode(sample.payload.to_bytes(), Command)
-        threading.Timer(0.04, lambda: pub.put(state(cmd.k + 1))).start()
-
-    qbl = fake.declare_queryable(KEYS.bench_reset, on_reset)
-    csub = fake.declare_subscriber(KEYS.command, on_command)
+    fb = _FakeLockstepBench("S", key, lambda fb, cmd: threading.Timer(
+        0.04, lambda: fb.pub.put(fb.state(cmd.k + 1))).start())
+    ctl = fb.ctl
     zb = ZenohBench(ctl, KEYS, timeout=2, busy_poll=0.002)
     zb.bind("controller", key)
     time.sleep(1.0)
@@ -786,8 +781,4 @@ def test_polling_sleeps_once_the_bench_is_slow():
         assert wall > 0.3 and cpu < 0.5 * wall, (cpu, wall)
     finally:
         zb.close()
-        csub.undeclare()
-        qbl.undeclare()
-        pub.undeclare()
-        ctl.close()
-        fake.close()
+        fb.close()
