@@ -196,12 +196,19 @@ class Loops:
         self.bench.bind(p.controller_id, p.session_key)
         self.n = 0
 
-    def run(self, loops: int, steps: int) -> list:
-        from controller_node.loop import ControlLoop, drive
+    def control_loop(self):
+        """A fresh ControlLoop on the agreed contract."""
+        from controller_node.loop import ControlLoop
 
-        case, c, reports = self.case, self.neg.contract, []
+        case, c = self.case, self.neg.contract
+        return ControlLoop(self.mpc, self.model, case.reference, case.ref_index, c.u_lo, c.u_hi, case.ts)
+
+    def run(self, loops: int, steps: int) -> list:
+        from controller_node.loop import drive
+
+        reports = []
         for _ in range(loops):
-            loop = ControlLoop(self.mpc, self.model, case.reference, case.ref_index, c.u_lo, c.u_hi, case.ts)
+            loop = self.control_loop()
             loop_id = f"lat-{self.n}"
             self.n += 1
             drive(loop, self.bench, loop_id, steps)
@@ -214,31 +221,17 @@ class Loops:
         stop(self.act)
 
 
-def cold_step(steps: int = 300, gap: float = 300e-6) -> dict[str, float]:
-    """Median time of one ControlLoop.step (vehicle case, 0.3 degree contract, in this process)
-    after ``gap`` seconds of sleeping, of spinning, and of nothing between the steps: what a
-    core that sleeps between two messages costs the next step."""
-    from actuator_node.model import load_actuator
-    from actuator_node.port import LocalActuatorPort
-    from controller_node.loop import ControlLoop
-    from controller_node.mpc import MPC
-    from controller_node.negotiation import negotiate
-    from controller_node.plant import load_case
-
-    case = load_case(ROOT / "cases" / "vehicle_steering.toml")
-    model = case.plant.sampled(case.ts).incremental()
-    neg = negotiate(LocalActuatorPort(load_actuator(ROOT / "cases" / "steering_actuator.toml")), model,
-                    case.y_max, case.u_max, case.du_max_list[2])
-    mpc = MPC(neg.constraints, neg.rci.C, case.Q, case.R, case.horizon)
-    A, B = model.sampled.plant.A, model.sampled.plant.B
+def cold_step(loops: Loops, steps: int = 300, gap: float = 300e-6) -> dict[str, float]:
+    """Median time of one ControlLoop.step (``loops``' contract, in this process) after ``gap``
+    seconds of sleeping, of spinning, and of nothing between the steps: what a core that sleeps
+    between two messages costs the next step."""
+    A, B = loops.model.sampled.plant.A, loops.model.sampled.plant.B
     out = {}
     for mode in ("warm", "sleep", "spin"):
         times, loop, x = [], None, None
         for k in range(steps):
             if k % 34 == 0:
-                loop = ControlLoop(mpc, model, case.reference, case.ref_index, neg.contract.u_lo,
-                                   neg.contract.u_hi, case.ts)
-                x = np.zeros(A.shape[0])
+                loop, x = loops.control_loop(), np.zeros(A.shape[0])
             if mode == "sleep":
                 time.sleep(gap)
             elif mode == "spin":
@@ -272,6 +265,7 @@ def main(argv=None) -> int:
                 trips[m] += p.measure(args.pings)
             for name, lp in loops.items():
                 reps[name] += lp.run(1, 34)
+        cs = cold_step(loops["loop-polled"])
     finally:
         for lp in loops.values():
             lp.close()
@@ -299,7 +293,6 @@ def main(argv=None) -> int:
     print(f"  lockstep / ping-pong with a polling echo: median {l_med / q_med:.2f}x, p99 {l_p99 / q_p99:.2f}x")
     print("  (loop: the median over the loops of each loop's median and of each loop's p99; busy polling keeps a "
           "core busy while a loop runs, see --busy-poll-ms)")
-    cs = cold_step()
     print(f"  one ControlLoop.step in one process: {cs['warm'] * 1e6:.0f} us back to back, "
           f"{cs['spin'] * 1e6:.0f} us after spinning 300 us, {cs['sleep'] * 1e6:.0f} us after sleeping 300 us "
           f"({cs['sleep'] / cs['spin']:.1f}x: what busy polling saves each step)")

@@ -23,13 +23,13 @@ from protocol import (
     ErrorSetRequest, Keys, LoopStart, PlantState, ProtocolError, content_hash, decode, encode,
 )
 from protocol.cli import BUSY_POLL, checked_busy_poll
-from protocol.codec import decode_state, encode_command
+from protocol.codec import encode_command
 from protocol.auth import command_tag, request_tag, state_tag, tag_ok
 from protocol.messages import DEFAULT_CONTROLLER_ID, ContractQuery, SwitchBoundsReply, SwitchBoundsRequest
 
 from protocol.tap import tap
 
-from .loop import Observation
+from .loop import as_observation
 from .negotiation import Contract, Declaration, ErrorSetAnswer
 
 __all__ = ["ActuatorLost", "ActuatorUnavailable", "RemoteError", "BenchProtocolError", "ZenohActuatorPort",
@@ -258,7 +258,7 @@ class ZenohActuatorPort:
 
 
 class _Run:
-    """A lockstep loop that :meth:`ZenohBench.run_lockstep` steps in the state callback."""
+    """A lockstep loop that :meth:`ZenohBench.run_lockstep` steps as each state arrives."""
 
     __slots__ = ("loop_id", "handler", "after", "k", "progress", "done", "error")
 
@@ -286,8 +286,8 @@ class ZenohBench:
     reads the plant states from a Zenoh FIFO channel in the calling thread, and for this long
     after each command it polls without sleeping (``os.sched_yield`` between polls, so that any
     other runnable thread still gets the core). On this machine (a VM) a core that idles for
-    even 300 us comes back with cold caches: the same step then costs 5x as long (measured in
-    benchmarks/bench_latency.py, section ``latency``). The cost is one core kept busy while a
+    even 300 us comes back with cold caches: the same step then costs about 3x as long as after
+    300 us of spinning (measured in benchmarks/bench_latency.py, section ``latency``). The cost is one core kept busy while a
     lockstep loop waits for its bench. 0 turns polling off: the loop then steps in Zenoh's
     receive callback and the core sleeps between states.
     """
@@ -308,7 +308,7 @@ class ZenohBench:
         self._last_state_seq = -1
         self._controller_id = DEFAULT_CONTROLLER_ID
         self._key: str | None = None
-        self._run: _Run | None = None              # a lockstep loop stepped in the callback
+        self._run: _Run | None = None              # the lockstep loop of run_lockstep, if one runs
         self._run_lock = threading.Lock()
         self._sub = session.declare_subscriber(keys.plant_state, self._on_state)
         # DROP: a third peer subscribed to the commands that stops reading must not stall this loop
@@ -323,7 +323,7 @@ class ZenohBench:
         data = sample.payload.to_bytes()
         tap("controller", "sub-in", sample.key_expr, data)
         try:
-            st = decode_state(data)            # = decode(data, PlantState)
+            st = decode(data, PlantState)
         except ProtocolError:
             self.dropped += 1
             return
@@ -355,9 +355,7 @@ class ZenohBench:
             self._last_state_seq = st.seq
             run.progress = time.monotonic()
             try:
-                # np.array of the lists: st.as_array() (the same) costs more on this path
-                u = run.handler(Observation(st.k, np.array(st.x_p, float), None if st.u_held is None
-                                            else np.array(st.u_held, float)))
+                u = run.handler(as_observation(st))
                 data = None if u is None else self._command(run.loop_id, st.k, u)
             except BaseException as exc:     # handed to the waiting thread, raised there
                 run.error = exc
@@ -468,7 +466,7 @@ class ZenohBench:
         return False
 
     def _command(self, loop_id: str, k: int, u) -> bytes:
-        u = u.tolist() if type(u) is np.ndarray and u.dtype == np.float64 else np.asarray(u, float).tolist()
+        u = np.asarray(u, float).tolist()
         auth = None if self._key is None else command_tag(self._key, loop_id, self._seq, k, u)
         data = encode_command(loop_id, self._seq, k, u, auth)   # = encode(Command(...)), checked
         self._seq += 1

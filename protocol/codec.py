@@ -219,25 +219,6 @@ def _allowed_kinds(expected: Union[type, tuple[type, ...], None]) -> Optional[tu
     return tuple(kinds)
 
 
-_UNPACK_LIMITS = dict(raw=False, use_list=True, strict_map_key=True, max_str_len=_MAX_STR_BYTES, max_bin_len=0,
-                      max_ext_len=0, max_array_len=_MAX_ARRAY_LEN, max_map_len=_MAX_MAP_LEN)
-
-
-def decode_state(payload: bytes) -> ProtocolMessage:
-    """``decode(payload, PlantState)``, the same result and the same errors, with less on the
-    loop's latency path: a payload that passes the fast check (:func:`_fast_state`) is built
-    straight away, any other goes through :func:`decode` (and gets its error)."""
-    if type(payload) is bytes and 0 < len(payload) <= MAX_PAYLOAD_BYTES:
-        try:
-            d = msgpack.unpackb(payload, **_UNPACK_LIMITS)
-        except Exception:
-            d = None
-        if (type(d) is dict and d.get("kind") == "plant_state" and type(d.get("schema_version")) is int
-                and d["schema_version"] == PROTOCOL_VERSION and _fast_state(d)):
-            return _construct(MESSAGE_TYPES["plant_state"], d)
-    return decode(payload, MESSAGE_TYPES["plant_state"])
-
-
 def _decode(payload: Any, allowed: Optional[tuple[str, ...]]) -> ProtocolMessage:
     if not isinstance(payload, (bytes, bytearray, memoryview)):
         raise ProtocolError(
@@ -291,7 +272,17 @@ def _decode(payload: Any, allowed: Optional[tuple[str, ...]]) -> ProtocolMessage
 
 def _unpack(payload: Union[bytes, bytearray, memoryview]) -> Any:
     try:
-        return msgpack.unpackb(payload, **_UNPACK_LIMITS)
+        return msgpack.unpackb(
+            payload,
+            raw=False,
+            use_list=True,
+            strict_map_key=True,
+            max_str_len=_MAX_STR_BYTES,
+            max_bin_len=0,
+            max_ext_len=0,
+            max_array_len=_MAX_ARRAY_LEN,
+            max_map_len=_MAX_MAP_LEN,
+        )
     except Exception as exc:
         detail = str(exc) or "malformed data"
         raise ProtocolError(
