@@ -561,12 +561,12 @@ def test_contract_monitor_unit():
 
 class _FakeLockstepBench:
     """A stand-in lockstep bench on a real Zenoh session (127.0.0.1): ``bench/reset`` answers the
-    tagged state at k = 0 of loop ``loop_id``, and each command (decoded) goes to
+    tagged state at k = 0 of the loop it names, and each command (decoded) goes to
     ``on_command(self, cmd)``, which publishes states made by :meth:`state`. ``ctl`` is a
     controller-side session connected to it."""
 
-    def __init__(self, loop_id: str, key: str, on_command):
-        self.loop_id, self.key, self.seq = loop_id, key, 100
+    def __init__(self, key: str, on_command):
+        self.key, self.seq = key, 100
         port = free_port()
         self.fake = zenoh.open(make_config(None, [f"tcp/127.0.0.1:{port}"], None))
         self.ctl = zenoh_session(port)
@@ -577,10 +577,11 @@ class _FakeLockstepBench:
                                          lambda smp: on_command(self, decode(smp.payload.to_bytes(), Command))),
         ]
 
-    def state(self, k: int, key: str | None = None, seq: int | None = None) -> bytes:
-        """The state at k (x_p = 0) with the next sequence number (or ``seq``), tagged with ``key``."""
+    def state(self, loop_id: str, k: int, key: str | None = None, seq: int | None = None) -> bytes:
+        """The state at k (x_p = 0) of loop ``loop_id`` with the next sequence number (or ``seq``),
+        tagged with ``key``."""
         self.seq += 1
-        m = {"loop_id": self.loop_id, "seq": self.seq if seq is None else seq, "k": k, "t": 0.1 * k,
+        m = {"loop_id": loop_id, "seq": self.seq if seq is None else seq, "k": k, "t": 0.1 * k,
              "x_p": [0.0, 0.0], "u_held": [0.0]}
         m["auth"] = state_tag(key or self.key, m["loop_id"], m["seq"], k, m["t"], m["x_p"], m["u_held"])
         return encode(PlantState(**m))
@@ -588,9 +589,9 @@ class _FakeLockstepBench:
     def _on_reset(self, q) -> None:
         with q:
             self.seq = 100
-            q.reply(q.key_expr, encode(PlantState(loop_id=self.loop_id, seq=100, k=0, t=0.0, x_p=[0.0, 0.0],
-                                                  realtime=False,
-                                                  auth=state_tag(self.key, self.loop_id, 100, 0, 0.0, [0.0, 0.0], None))))
+            lid = decode(q.payload.to_bytes(), LoopStart).loop_id
+            q.reply(q.key_expr, encode(PlantState(loop_id=lid, seq=100, k=0, t=0.0, x_p=[0.0, 0.0], realtime=False,
+                                                  auth=state_tag(self.key, lid, 100, 0, 0.0, [0.0, 0.0], None))))
 
     def close(self) -> None:
         for e in [*self._entities, self.pub]:
@@ -621,17 +622,17 @@ def test_lockstep_loop_stepped_in_the_callback_keeps_every_rule(busy_poll):
         if mode == "silent" and cmd.k >= 2:
             return
         if mode == "noise":                        # forged, another loop's and a replay first
-            fb.pub.put(fb.state(cmd.k + 1, new_session_key()))
-            fb.pub.put(encode(PlantState(loop_id="L", seq=999, k=cmd.k + 1, t=0.0, x_p=[9.0, 9.0])))
-            fb.pub.put(fb.state(cmd.k, seq=100))
-        fb.pub.put(fb.state(cmd.k + (2 if mode == "skip" and cmd.k == 3 else 1)))
+            fb.pub.put(fb.state(cmd.loop_id, cmd.k + 1, new_session_key()))
+            fb.pub.put(encode(PlantState(loop_id=cmd.loop_id, seq=999, k=cmd.k + 1, t=0.0, x_p=[9.0, 9.0])))
+            fb.pub.put(fb.state(cmd.loop_id, cmd.k, seq=100))
+        fb.pub.put(fb.state(cmd.loop_id, cmd.k + (2 if mode == "skip" and cmd.k == 3 else 1)))
 
-    fb = _FakeLockstepBench("L", key, on_command)
+    fb = _FakeLockstepBench(key, on_command)
     ctl = fb.ctl
     zb = ZenohBench(ctl, KEYS, timeout=1, busy_poll=busy_poll)
     zb.bind("controller", key)
     time.sleep(1.0)
-    booked = []
+    booked, runs = [], []
 
     def run(steps, fail_at=None, after_fails_at=None):
         seen = []
@@ -648,9 +649,13 @@ def test_lockstep_loop_stepped_in_the_callback_keeps_every_rule(busy_poll):
                 if seen[-1] == after_fails_at:
                     raise RuntimeError("bookkeeping failed")
 
-        first = zb.reset("L")
+        # a new loop id each run, as the command line uses: a state still in flight from the run
+        # before (its command left before the error) is another loop's, and dropped
+        lid = f"L{len(runs)}"
+        runs.append(lid)
+        first = zb.reset(lid)
         booked.clear()
-        zb.run_lockstep("L", Observation(first.k, first.as_array(), None), Handler())
+        zb.run_lockstep(lid, Observation(first.k, first.as_array(), None), Handler())
         return seen
 
     try:
@@ -679,8 +684,8 @@ def test_lockstep_loop_stepped_in_the_callback_keeps_every_rule(busy_poll):
         with pytest.raises(RuntimeError, match="bookkeeping"):
             run(8, after_fails_at=3)
         assert run(3) == [0, 1, 2, 3]                 # and the bench is usable again
-        first = zb.reset("L")                         # the callback subscriber is back: apply works
-        assert zb.apply("L", first.k, np.array([0.0])).k == 1
+        first = zb.reset("La")                        # the callback subscriber is back: apply works
+        assert zb.apply("La", first.k, np.array([0.0])).k == 1
     finally:
         zb.close()
         fb.close()
@@ -760,8 +765,8 @@ def test_polling_sleeps_once_the_bench_is_slow():
     from controller_node.loop import Observation
 
     key = new_session_key()
-    fb = _FakeLockstepBench("S", key, lambda fb, cmd: threading.Timer(
-        0.04, lambda: fb.pub.put(fb.state(cmd.k + 1))).start())
+    fb = _FakeLockstepBench(key, lambda fb, cmd: threading.Timer(
+        0.04, lambda: fb.pub.put(fb.state(cmd.loop_id, cmd.k + 1))).start())
     ctl = fb.ctl
     zb = ZenohBench(ctl, KEYS, timeout=2, busy_poll=0.002)
     zb.bind("controller", key)
