@@ -23,7 +23,7 @@ from protocol import (
 from protocol.auth import command_tag, new_session_key, request_tag, tag_ok
 from protocol.cli import BUSY_POLL, checked_busy_poll
 from protocol.codec import encode_state
-from protocol.tap import tap
+from protocol.tap import ON as TAP, tap
 
 from .bench_loop import BenchLoop, Session
 
@@ -181,7 +181,8 @@ class BenchQueryables:
         # (BenchLoop.latency takes it only for a command that passes them)
         received = time.perf_counter()
         data = sample.payload.to_bytes() if len(sample.payload) <= MAX_PAYLOAD_BYTES else b""
-        tap("actuator", "sub-in", sample.key_expr, data)
+        if TAP:
+            tap("actuator", "sub-in", sample.key_expr, data)
         try:
             cmd = decode(data, Command)
         except ProtocolError as exc:
@@ -321,7 +322,8 @@ class BenchQueryables:
         the floor's ping-pong starts its clock (the command for this state can only follow it)."""
         # = encode(msg): the wire map built directly (protocol.codec.encode_state)
         data = encode_state(msg.loop_id, msg.seq, msg.k, msg.t, msg.x_p, msg.u_held, msg.auth, msg.realtime)
-        tap("actuator", "put", self.keys.plant_state, data)
+        if TAP:
+            tap("actuator", "put", self.keys.plant_state, data)
         loop.published_at = time.perf_counter()
         try:
             self._state_pub.put(data)

@@ -225,7 +225,7 @@ def cold_step(loops: Loops, steps: int = 300, gap: float = 300e-6) -> dict[str, 
     """Median time of one ControlLoop.step (``loops``' contract, in this process) after ``gap``
     seconds of sleeping, of spinning, and of nothing between the steps: what a core that sleeps
     between two messages costs the next step."""
-    A, B = loops.model.sampled.plant.A, loops.model.sampled.plant.B
+    A, B = loops.model.sampled.A_m, loops.model.sampled.B_m   # the sampled plant (5)
     out = {}
     for mode in ("warm", "sleep", "spin"):
         times, loop, x = [], None, None
@@ -239,7 +239,7 @@ def cold_step(loops: Loops, steps: int = 300, gap: float = 300e-6) -> dict[str, 
                 while time.perf_counter() < end:
                     pass
             t = time.perf_counter()
-            u = loop.step(k % 34, x, loop.v.copy())
+            u = loop.step(k % 34, x.tolist(), loop.v.tolist())     # the lists, as the Zenoh loop passes them
             times.append(time.perf_counter() - t)
             x = A @ x + B @ u
         out[mode] = statistics.median(times)

@@ -11,8 +11,9 @@ to Delta U and U so that the command itself still honours the contract.
 from __future__ import annotations
 
 import math
+from math import isfinite
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 
@@ -23,8 +24,28 @@ from .target import TargetCalculator
 __all__ = ["ControlLoop", "StepRecord"]
 
 
-@dataclass(frozen=True)
-class StepRecord:
+def _clip(du: list, v: list, du_max: list, u_lo: list, u_hi: list) -> tuple[list, list]:
+    """The step and the command the contract allows: Delta u clipped to Delta U, then u = v +
+    Delta u clipped to U, and the Delta u = u - v that leaves. Element by element as
+    ``np.minimum(np.maximum(a, lo), hi)`` computes it (the same floats, NaN and signed zeros
+    alike: numpy's maximum(a, b) is a if a > b or a is NaN, else b), on Python floats: on these
+    few numbers seven ufunc calls cost more than the loop."""
+    dus, us = [], []
+    for d, vi, a, lo, hi in zip(du, v, du_max, u_lo, u_hi):
+        na = -a
+        d = d if d > na or d != d else na
+        d = d if d < a or d != d else a
+        w = vi + d
+        w = w if w > lo or w != w else lo
+        w = w if w < hi or w != w else hi
+        us.append(w)
+        dus.append(w - vi)
+    return dus, us
+
+
+class StepRecord(NamedTuple):
+    """What one period measured, asked and commanded (a named tuple: built on every step)."""
+
     k: int
     t: float
     x_p: np.ndarray
@@ -73,33 +94,87 @@ class ControlLoop:
             self.target = TargetCalculator(self.model, self.mpc.C, [sig], margin=self.eq_margin)
         self._plan: np.ndarray | None = None
         self._last_request: tuple | None = None
-        self._prepared: tuple | None = None      # (k, t, r, target) computed ahead by prepare()
+        self._prepared: tuple | None = None      # (k, t, r, target, key) computed ahead by prepare()
+        self._vl: tuple = (None, None)           # (v, v as a list) while v is the one this loop set
+        self._cl: tuple = (None, None, None)     # the contract's arrays and their lists (_contract_lists)
 
     def measure(self, x_p, v_measured) -> np.ndarray:
         """The measured x_p(k) as a checked array; ``v_measured`` (the command the bench held, if
         it says) replaces v, and a difference from ours counts as a command not applied. Shared by
         :class:`controller_node.switch_loop.SwitchingLoop`, which has the same counters."""
         # plain Python on these few numbers: numpy's allclose/isfinite cost more than the MPC
+        n, m = self.model.dims
         x_p = np.asarray(x_p, float).ravel()
         if v_measured is not None:
-            v_measured = np.asarray(v_measured, float).reshape(self.model.m)
+            v_measured = np.asarray(v_measured, float).reshape(m)
             # np.allclose(v_measured, self.v, rtol=0, atol=1e-12): equal (also inf) or within atol
             if not all(a == b or abs(a - b) <= 1e-12 for a, b in zip(v_measured.tolist(), self.v.tolist())):
                 self.commands_not_applied += 1
             self.v = v_measured
-        if x_p.shape != (self.model.sampled.plant.n,) or not all(map(math.isfinite, x_p.tolist())):
-            raise ValueError(f"plant state must be {self.model.sampled.plant.n} finite numbers")
+        if x_p.shape != (n,) or not all(map(math.isfinite, x_p.tolist())):
+            raise ValueError(f"plant state must be {n} finite numbers")
         return x_p
 
+    def _measure(self, x_p, v_measured) -> tuple[np.ndarray, np.ndarray, list]:
+        """:meth:`measure`, with the MPC's state x = (x_p, v) and v as a list of floats.
+
+        The plant states from the wire bring x_p(k) and the held command as lists of numbers:
+        from those, x is one conversion, x_p and v are views of it, and the checks run on the
+        lists. Each numpy call on these few numbers costs a microsecond or more, more than the
+        Python around it; anything else takes the general route (:meth:`measure`)."""
+        n, m = self.model.dims
+        if type(x_p) is list and len(x_p) == n and (
+                v_measured is None or type(v_measured) is list and len(v_measured) == m):
+            vl = self._v_list() if v_measured is None else v_measured
+            xs = x_p + vl
+            x = np.array(xs, float)           # ValueError for what is not a number, as np.asarray
+            if v_measured is not None:
+                # np.allclose(v_measured, self.v, rtol=0, atol=1e-12): equal (also inf) or within atol
+                exact = True
+                for a, b in zip(v_measured, self._v_list()):
+                    if a != b:
+                        exact = False
+                        if not abs(a - b) <= 1e-12:
+                            self.commands_not_applied += 1
+                            break
+                if not exact:         # (else v holds these numbers already: our command, as held)
+                    self.v = x[n:]
+                    # (the list's numbers, ints included, give the floats of the array in _clip's arithmetic)
+                    self._vl = (self.v, vl)
+            for a in x_p:
+                if not isfinite(a):
+                    raise ValueError(f"plant state must be {n} finite numbers")
+            return x[:n], x, vl
+        x_p = self.measure(x_p, v_measured)
+        return x_p, np.concatenate([x_p, self.v]), self.v.tolist()
+
+    def _v_list(self) -> list:
+        """v as a list of floats: kept beside the array while v is the one this loop set."""
+        arr, vl = self._vl
+        if arr is not self.v:
+            vl = self.v.tolist()
+            self._vl = (self.v, vl)
+        return vl
+
+    def _contract_lists(self) -> tuple:
+        """(Delta u_max, u_lo, u_hi) as lists of floats, for :func:`_clip`; kept while the arrays
+        are the same objects (the contract of a loop does not change while it runs)."""
+        c = self._cl
+        dm, lo, hi = self.mpc.du_max, self.u_lo, self.u_hi
+        if c[0] is not dm or c[1] is not lo or c[2] is not hi:
+            c = self._cl = (dm, lo, hi, dm.tolist(), np.asarray(lo, float).tolist(), np.asarray(hi, float).tolist())
+        return c[3:]
+
     def _request(self, k: int) -> tuple:
-        """(t, r, target) of instant k: the requested values r = reference(k T_s) and the target
-        calculator's equilibrium for them; what :meth:`prepare` computed ahead, if it was for k."""
+        """(t, r, target, key) of instant k: the requested values r = reference(k T_s), the target
+        calculator's equilibrium for them and r as a tuple; what :meth:`prepare` computed ahead,
+        if it was for k."""
         p = self._prepared
         if p is not None and p[0] == k:
             return p[1:]
         t = k * self.ts
         r = np.atleast_1d(np.asarray(self.reference(t), float))
-        return t, r, self.target(r)
+        return t, r, self.target(r), tuple(r.tolist())
 
     def prepare(self, k: int) -> None:
         """Compute ahead what :meth:`step` at instant k needs that does not depend on the
@@ -114,41 +189,62 @@ class ControlLoop:
         ``v_measured`` is the command the bench really held over the last period (it differs
         from ours only if ours was lost, late or rejected); the state x = (x_p, v) uses it.
         """
-        x_p = self.measure(x_p, v_measured)
-        t, r, tgt = self._request(k)
-        key = tuple(r.tolist())
+        x_p, x, vl = self._measure(x_p, v_measured)
+        t, r, tgt, key = self._request(k)
         if key != self._last_request:
             self._last_request = key
             if not tgt.reachable:
                 self.unreachable.append((t, r.copy(), tgt.values.copy()))
-        x = np.concatenate([x_p, self.v])
-        res = self.mpc.solve(x, tgt.x_e)
-        if res.solved:
-            du = res.du
-            self._plan = res.plan
+        z, solved, in_C = self._solve(x, tgt.x_e, vl)
+        m = len(vl)
+        if solved:
+            dul = z[:m] if type(z) is list else z[:m].tolist()
+            self._plan = z                  # the plan, stacked: Delta u_0, Delta u_1, ... (m each)
         else:
             self.infeasible_steps += 1
-            if self._plan is not None and self._plan.shape[0] > 1:
-                self._plan = self._plan[1:]
-                du = self._plan[0].copy()
+            p = self._plan
+            if p is not None and len(p) > m:
+                # the shifted previous plan (Delta u_1*, ... of the last solved step)
+                p = self._plan = p[m:]
+                dul = list(p[:m])
             else:
                 self._plan = None
-                du = np.zeros(self.model.m)
-        if not res.in_C:
+                dul = [0.0] * m
+        if not in_C:
             self.left_C_steps += 1
-        # np.clip(a, lo, hi) is minimum(maximum(a, lo), hi); the ufuncs directly skip its wrappers
-        du_max = self.mpc.du_max
-        du = np.minimum(np.maximum(du, -du_max), du_max)
-        u = np.minimum(np.maximum(self.v + du, self.u_lo), self.u_hi)
-        du = u - self.v
-        self.records.append(StepRecord(k, t, x_p, self.v.copy(), du, u, r, tgt.values, res.solved, res.in_C))
+        dul, ul = _clip(dul, vl, *self._contract_lists())
+        u = np.array(ul)
+        # (v is never changed in place: this loop replaces it, so the record keeps it as it is)
+        self.records.append(StepRecord(k, t, x_p, self.v, np.array(dul), u, r, tgt.values, solved, in_C))
         self.v = u
+        self._vl = (u, ul)
         return u
 
+    def _solve(self, x: np.ndarray, x_e: np.ndarray, vl: list) -> tuple:
+        """The MPC's solve of (18) at x = (x_p, v) towards x_e as (plan, solved, in_C), the plan
+        stacked (N m values: a list, or an array where the MPC gives one). x_p is checked finite
+        by :meth:`_measure`, v (``vl``) here; then the MPC's own solve skips the checks already
+        made (MPC._solve_raw, where the MPC has one: the implicit-C MPC has not)."""
+        mpc = self.mpc
+        raw = getattr(mpc, "_solve_raw", None)
+        if raw is not None:
+            for a in vl:
+                if not isfinite(a):
+                    break
+            else:
+                z, _, in_C = raw(x, x_e)
+                return (None if z is None else z.tolist()), z is not None, in_C
+        res = mpc.solve(x, x_e)          # raises for a non-finite v, with the MPC's own message
+        return res.plan.ravel() if res.solved else None, res.solved, res.in_C
 
-@dataclass(frozen=True)
-class Observation:
-    """What the plant side reports at instant k: x_p(k) and the command held up to k (if known)."""
+
+class Observation(NamedTuple):
+    """What the plant side reports at instant k: x_p(k) and the command held up to k (if known).
+    (A named tuple: built on every step.)
+
+    As arrays; a plant port that steps the loop straight from the wire (the Zenoh bench's
+    lockstep loop) passes the message's own lists, which :meth:`ControlLoop.step` takes with
+    one conversion, and :func:`as_observation` turns into arrays."""
 
     k: int
     x_p: np.ndarray
@@ -164,9 +260,11 @@ class PlantPort:
 
 
 def as_observation(st) -> Observation:
-    """Observation from an Observation or a protocol PlantState."""
+    """Observation with arrays from an Observation (also one with lists) or a protocol PlantState."""
     if isinstance(st, Observation):
-        return st
+        if type(st.x_p) is np.ndarray and (st.u_held is None or type(st.u_held) is np.ndarray):
+            return st
+        return Observation(st.k, np.asarray(st.x_p, float), None if st.u_held is None else np.asarray(st.u_held, float))
     return Observation(st.k, st.as_array(), None if st.u_held is None else np.array(st.u_held))
 
 
@@ -193,7 +291,7 @@ class _Stepper:
             self.after()
         self.last = obs
         if obs.k >= self.steps:
-            self._check(obs)
+            self._check(as_observation(obs))
             self._prev = None
             return None
         u = self.loop.step(obs.k, obs.x_p, obs.u_held)
@@ -208,10 +306,11 @@ class _Stepper:
         if pending is None:
             return
         obs, u = pending
+        obs = as_observation(obs)
         self._check(obs)
         self.xs.append(obs.x_p)
         self.ks.append(obs.k)
-        self._prev = pending
+        self._prev = (obs, u)
         if self._prepare is not None and obs.k + 1 < self.steps:
             self._prepare(obs.k + 1)
 
@@ -243,7 +342,7 @@ def drive(loop: ControlLoop, plant: PlantPort, loop_id: str, steps: int, monitor
             obs = as_observation(plant.apply(loop_id, obs.k, u))
             u = stepper(obs)
     stepper.after()
-    ks, obs = stepper.ks, stepper.last
+    ks, obs = stepper.ks, as_observation(stepper.last)
     return {
         "t": np.array(ks) * loop.ts,
         "k": np.array(ks),

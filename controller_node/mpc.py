@@ -43,6 +43,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import daqp
 import numpy as np
@@ -63,6 +64,8 @@ DEFAULT_PRUNE_BUDGET_S = 2.0
 #: a row counts as implied when its maximum over the others exceeds its bound by at most this
 #: (rows are normalised, so it is a distance in the (z, x_0) space)
 PRUNE_TOL = 1e-9
+#: up to this many rows of C, whether x is in C is checked on a Python list (MPC.solve)
+SMALL_C_ROWS = 64
 #: DAQP's feasibility tolerance (its default 1e-6 is coarse next to Delta u_max ~ 5e-3 rad)
 DAQP_PRIMAL_TOL = 1e-9
 #: PIQP's stopping tolerances (absolute, relative)
@@ -89,9 +92,9 @@ _DAQP_STATUS = {
 _PIQP_STATUS = {getattr(piqp, n): n for n in dir(piqp) if n.startswith("PIQP_")}
 
 
-@dataclass(frozen=True)
-class MPCStep:
-    """One solve: the first step change, the status, whether x was in C, the whole plan."""
+class MPCStep(NamedTuple):
+    """One solve: the first step change, the status, whether x was in C, the whole plan (a
+    named tuple: built on every step)."""
 
     du: np.ndarray
     solved: bool
@@ -200,6 +203,7 @@ class MPC:
         # x, x_e and a constant 1 for the per-step product
         self._v = np.zeros(2 * n + 1)
         self._v[-1] = 1.0
+        self._x_e = None          # the x_e last written into _v (MPC._solve)
         self._qp = self._setup(self._M, self._S, self._g)
         self._qp_full = self._qp if self.rows == self.rows_full else self._setup(M, S, gg)
 
@@ -219,6 +223,13 @@ class MPC:
         out[:nz] = self.z_hi
         qp = _QP(T=T, out=out, prod=out[nz:], bu=out[: nz + r], h=out[nz : nz + r],
                  slack=out[nz + r : nz + r + nC], c=out[nz + r + nC :])
+        slack = qp.slack
+        if nC <= SMALL_C_ROWS:
+            # x in C: min(b_C - A_C x) >= -tol. On a few rows the Python min of the list is a
+            # third of numpy's reduction (its dispatch costs more than the rows)
+            qp.in_C = lambda: min(slack.tolist()) >= -ABS_TOL
+        else:
+            qp.in_C = lambda: bool(slack.min() >= -ABS_TOL)
         if self.solver == "daqp":
             qp.run = _daqp_runner(self._H, M, g, self.z_lo, self.z_hi, qp)
         else:
@@ -239,20 +250,44 @@ class MPC:
         # Python float sums: NaN or inf anywhere makes them non-finite, without numpy warnings
         if not math.isfinite(sum(x.tolist()) + sum(x_e.tolist())):
             _check_finite(x, x_e)
-        v = self._v
-        v[:n] = x
-        v[n:-1] = x_e
-        qp = self._qp
-        np.dot(qp.T, v, out=qp.prod)
-        in_C = bool(qp.slack.min() >= -ABS_TOL)
-        if not in_C and qp is not self._qp_full:
-            qp = self._qp_full
-            np.dot(qp.T, v, out=qp.prod)
-        z, status = qp.run()
+        self._x_e = None          # x_e is written whatever it is (the caller may change it in place) ...
+        try:
+            return self._solve(x, x_e)
+        finally:
+            self._x_e = None      # ... and not taken as known by the next _solve_raw
+
+    def _solve(self, x: np.ndarray, x_e: np.ndarray) -> MPCStep:
+        """:meth:`solve` without its checks, for a caller that has made them."""
+        z, status, in_C = self._solve_raw(x, x_e)
         if z is None:
             z = np.full(self.N * self.m, np.nan)
             return MPCStep(z[: self.m], False, status, in_C, z.reshape(self.N, self.m))
         return MPCStep(z[: self.m], True, status, in_C, z.reshape(self.N, self.m))
+
+    def _solve_raw(self, x: np.ndarray, x_e: np.ndarray) -> tuple:
+        """The solve of (18) as (z, status, in_C), z the stacked plan (N m values, None unless
+        solved), for a caller that has made :meth:`solve`'s checks (ControlLoop.step: x of shape
+        (n,), finite, and x_e an equilibrium of its target calculator). x_e is written into the
+        product's vector only when it is another array than the last one: the target calculator
+        hands out one array per equilibrium, never changed."""
+        v = self._v
+        n = self.n
+        v[:n] = x
+        if x_e is not self._x_e:
+            if x_e.shape != (n,):
+                raise ValueError(f"equilibrium must have shape ({n},), got {x_e.shape}")
+            if not math.isfinite(sum(x_e.tolist())):
+                _check_finite(x, x_e)
+            v[n:-1] = x_e
+            self._x_e = x_e
+        qp = self._qp
+        np.dot(qp.T, v, out=qp.prod)
+        in_C = qp.in_C()
+        if not in_C and qp is not self._qp_full:
+            qp = self._qp_full
+            np.dot(qp.T, v, out=qp.prod)
+        z, status = qp.run()
+        return z, status, in_C
 
 
 def _check_finite(x: np.ndarray, x_e: np.ndarray) -> None:
@@ -276,6 +311,7 @@ class _QP:
     slack: np.ndarray
     c: np.ndarray
     run: object = None
+    in_C: object = None      # () -> whether x is in C, from slack
 
 
 def _daqp_runner(H, M, g, z_lo, z_hi, qp: _QP):

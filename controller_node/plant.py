@@ -9,6 +9,7 @@ with A = [[A_m, B_m], [0, I]], B = [[B_m], [I]], B_w = [[I], [0]].
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -140,6 +141,11 @@ class IncrementalModel:
     @property
     def m(self) -> int:
         return self.B.shape[1]
+
+    @functools.cached_property
+    def dims(self) -> tuple[int, int]:
+        """(n_p, m): the sizes of x_m and v in x = (x_m, v), looked up once (read on every step)."""
+        return self.sampled.plant.n, self.B.shape[1]
 
     @classmethod
     def from_sampled(cls, s: SampledPlant) -> "IncrementalModel":

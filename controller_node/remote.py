@@ -23,13 +23,13 @@ from protocol import (
     ErrorSetRequest, Keys, LoopStart, PlantState, ProtocolError, content_hash, decode, encode,
 )
 from protocol.cli import BUSY_POLL, checked_busy_poll
-from protocol.codec import encode_command
-from protocol.auth import command_tag, request_tag, state_tag, tag_ok
+from protocol.codec import decode_plant_state, encode_command
+from protocol.auth import loop_tags, request_tag, state_tag, tag_ok
 from protocol.messages import DEFAULT_CONTROLLER_ID, ContractQuery, SwitchBoundsReply, SwitchBoundsRequest
 
-from protocol.tap import tap
+from protocol.tap import ON as TAP, tap
 
-from .loop import as_observation
+from .loop import Observation
 from .negotiation import Contract, Declaration, ErrorSetAnswer
 
 __all__ = ["ActuatorLost", "ActuatorUnavailable", "RemoteError", "BenchProtocolError", "ZenohActuatorPort",
@@ -260,10 +260,11 @@ class ZenohActuatorPort:
 class _Run:
     """A lockstep loop that :meth:`ZenohBench.run_lockstep` steps as each state arrives."""
 
-    __slots__ = ("loop_id", "handler", "after", "k", "progress", "done", "error")
+    __slots__ = ("loop_id", "handler", "after", "k", "progress", "done", "error", "tags")
 
-    def __init__(self, loop_id: str, handler, k: int):
+    def __init__(self, loop_id: str, handler, k: int, key: str | None = None):
         self.loop_id, self.handler, self.k = loop_id, handler, k
+        self.tags = None if key is None else loop_tags(key, loop_id)   # the session's tags of this loop
         self.after = getattr(handler, "after", None)   # bookkeeping once a command has left
         self.progress = time.monotonic()      # when the last fresh state arrived
         self.done = threading.Event()
@@ -321,7 +322,15 @@ class ZenohBench:
 
     def _on_state(self, sample) -> None:
         data = sample.payload.to_bytes()
-        tap("controller", "sub-in", sample.key_expr, data)
+        if TAP:
+            tap("controller", "sub-in", sample.key_expr, data)
+        run = self._run
+        if run is not None:
+            # the loop's lane: a well-formed state of this run, genuine and the next one, is
+            # stepped from its map; anything else (or a full check's verdict) takes the full way
+            d = decode_plant_state(data)
+            if d is not None and self._step_next(run, d):
+                return
         try:
             st = decode(data, PlantState)
         except ProtocolError:
@@ -334,6 +343,22 @@ class ZenohBench:
             self._states.put_nowait(st)
         except queue.Full:
             self.dropped += 1          # a flood: the loop reads the newest states only anyway
+
+    def _step_next(self, run: "_Run", d: dict) -> bool:
+        """Step ``run`` on the plant state ``d`` (a map that passed the codec's fast check) if it
+        is this run's next state and genuine: what :meth:`_step_in_callback` does with it, by
+        the same rules, without building the message. False (nothing done, nothing counted)
+        for any other state: :meth:`_step_in_callback` then applies the full rules to it."""
+        seq, k, x_p, u_held = d["seq"], d["k"], d["x_p"], d.get("u_held")
+        if (d["loop_id"] != run.loop_id or run.tags is None
+                or not tag_ok(run.tags.state(seq, k, d["t"], x_p, u_held), d.get("auth"))):
+            return False
+        with self._run_lock:
+            if self._run is not run or run.done.is_set() or k != run.k + 1 or seq <= self._last_state_seq:
+                return False
+            data = self._step_locked(run, seq, k, x_p, u_held)
+        self._send(run, data)
+        return True
 
     def _step_in_callback(self, st: PlantState) -> None:
         """Lockstep (:meth:`run_lockstep`): the same rules as :meth:`apply`, and the next command
@@ -352,20 +377,37 @@ class ZenohBench:
                 run.error = exc
                 run.done.set()
                 return
-            self._last_state_seq = st.seq
-            run.progress = time.monotonic()
-            try:
-                u = run.handler(as_observation(st))
-                data = None if u is None else self._command(run.loop_id, st.k, u)
-            except BaseException as exc:     # handed to the waiting thread, raised there
-                run.error = exc
-                run.done.set()
-                return
-            run.k = st.k
-            if data is None:
-                run.done.set()
-                return
+            data = self._step_locked(run, st.seq, st.k, st.x_p, st.u_held)
+        self._send(run, data)
+
+    def _step_locked(self, run: "_Run", seq: int, k: int, x_p: list, u_held: list | None) -> bytes | None:
+        """The step on a fresh state of ``run`` (instant k), under the run lock: the handler's
+        command, encoded, or None when the run has ended (no command, or an error for the
+        waiting thread)."""
+        self._last_state_seq = seq
+        run.progress = time.monotonic()
+        try:
+            # the message's own lists: ControlLoop.step takes them with one conversion
+            u = run.handler(Observation(k, x_p, u_held))
+            data = None if u is None else self._command(run.loop_id, k, u)
+        except BaseException as exc:     # handed to the waiting thread, raised there
+            run.error = exc
+            run.done.set()
+            return None
+        run.k = k
+        if data is None:
+            run.done.set()
+        return data
+
+    def _send(self, run: "_Run", data: bytes | None) -> None:
+        """Publish the command of a step (outside the run lock), then the handler's bookkeeping."""
+        if data is None:
+            return
         self._put(data)
+        # Zenoh's sending thread, just woken by the put (most often on this core), gets the core
+        # now, before the bookkeeping below (tens of microseconds), not after it (benchmarks/
+        # bench_latency.py: about 5% off the loop's latency)
+        os.sched_yield()
         if run.after is not None:
             self._after(run)
 
@@ -393,7 +435,7 @@ class ZenohBench:
         u = handler(first)
         if u is None:
             return
-        run = _Run(loop_id, handler, first.k)
+        run = _Run(loop_id, handler, first.k, self._key)
         data = self._command(loop_id, first.k, u)
         polled = None
         if self.busy_poll > 0:
@@ -407,9 +449,7 @@ class ZenohBench:
                 self._states.get_nowait()
             self._run = run
         try:
-            self._put(data)
-            if run.after is not None:
-                self._after(run)
+            self._send(run, data)
             if polled is not None:
                 self._poll(run, polled)
             else:
@@ -466,14 +506,16 @@ class ZenohBench:
         return False
 
     def _command(self, loop_id: str, k: int, u) -> bytes:
-        u = np.asarray(u, float).tolist()
-        auth = None if self._key is None else command_tag(self._key, loop_id, self._seq, k, u)
+        # (the step's command is a float64 array already: one numpy call fewer)
+        u = u.tolist() if type(u) is np.ndarray and u.dtype == np.float64 else np.asarray(u, float).tolist()
+        auth = None if self._key is None else loop_tags(self._key, loop_id).command(self._seq, k, u)
         data = encode_command(loop_id, self._seq, k, u, auth)   # = encode(Command(...)), checked
         self._seq += 1
         return data
 
     def _put(self, data: bytes) -> None:
-        tap("controller", "put", self.keys.command, data)
+        if TAP:
+            tap("controller", "put", self.keys.command, data)
         self._pub.put(data)
 
     def _genuine(self, st: PlantState) -> bool:

@@ -31,7 +31,8 @@ import struct
 from functools import lru_cache
 from typing import Iterable
 
-__all__ = ["new_session_key", "request_tag", "command_tag", "state_tag", "issuer_tag", "tag_ok", "TAG_HEX"]
+__all__ = ["new_session_key", "request_tag", "command_tag", "state_tag", "issuer_tag", "tag_ok", "TAG_HEX",
+           "LoopTags", "loop_tags"]
 
 #: Hex digits of a tag (128 bits).
 TAG_HEX = 32
@@ -51,15 +52,56 @@ def _mac(key: bytes, parts: bytes) -> str:
     return hashlib.blake2b(parts, key=key, digest_size=TAG_HEX // 2).hexdigest()
 
 
-@lru_cache(maxsize=1024)
 def _text(s: str) -> bytes:
     b = s.encode()
     return struct.pack("<I", len(b)) + b
 
 
 @lru_cache(maxsize=64)
-def _layout(fmt: str) -> struct.Struct:
-    return struct.Struct(fmt)
+def _command_layout(n: int) -> struct.Struct:
+    return struct.Struct(f"<QQI{n}d")
+
+
+@lru_cache(maxsize=64)
+def _state_layout(n: int, m: int) -> struct.Struct:
+    return struct.Struct(f"<QQdI{n}d?I{m}d")
+
+
+class LoopTags:
+    """The tags of one loop's commands and states under one session key: :func:`command_tag` and
+    :func:`state_tag` for a caller that makes many (the loop's path, every period). The keyed
+    BLAKE2b state after each kind's constant prefix (b"cmd" or b"st", then the loop id) is
+    computed once; a tag copies it and hashes the variable fields, which gives the digest of the
+    whole message at once (the hash is a stream)."""
+
+    __slots__ = ("_cmd", "_st")
+
+    def __init__(self, key: str, loop_id: str):
+        k = _key(key)
+        self._cmd = hashlib.blake2b(b"cmd" + _text(loop_id), key=k, digest_size=TAG_HEX // 2)
+        self._st = hashlib.blake2b(b"st" + _text(loop_id), key=k, digest_size=TAG_HEX // 2)
+
+    def command(self, seq: int, k: int, u: list) -> str:
+        """:func:`command_tag` of this loop; ``u`` a list of floats."""
+        h = self._cmd.copy()
+        h.update(_command_layout(len(u)).pack(seq, k, len(u), *u))
+        return h.hexdigest()
+
+    def state(self, seq: int, k: int, t: float, x_p: list, u_held: list | None) -> str:
+        """:func:`state_tag` of this loop; ``x_p`` and ``u_held`` lists of floats (or None)."""
+        h = self._st.copy()
+        if u_held is None:
+            h.update(_state_layout(len(x_p), 0).pack(seq, k, t, len(x_p), *x_p, False, 0))
+        else:
+            h.update(_state_layout(len(x_p), len(u_held)).pack(seq, k, t, len(x_p), *x_p, True, len(u_held),
+                                                               *u_held))
+        return h.hexdigest()
+
+
+@lru_cache(maxsize=256)
+def loop_tags(key: str, loop_id: str) -> LoopTags:
+    """The :class:`LoopTags` of loop ``loop_id`` under ``key`` (kept for the last 256 pairs)."""
+    return LoopTags(key, loop_id)
 
 
 def request_tag(key: str, purpose: str, loop_id: str) -> str:
@@ -68,20 +110,18 @@ def request_tag(key: str, purpose: str, loop_id: str) -> str:
 
 
 def command_tag(key: str, loop_id: str, seq: int, k: int, u: Iterable[float]) -> str:
-    """Tag of the command u(k) with sequence number ``seq`` of loop ``loop_id``."""
-    u = list(u)
-    n = len(u)
-    return _mac(_key(key), b"cmd" + _text(loop_id) + _layout(f"<QQI{n}d").pack(seq, k, n, *u))
+    """Tag of the command u(k) with sequence number ``seq`` of loop ``loop_id``: keyed BLAKE2b over
+    b"cmd", the loop id (length first), then seq, k, len(u), u (little-endian u64, u64, u32,
+    float64s)."""
+    return loop_tags(key, loop_id).command(seq, k, list(u))
 
 
 def state_tag(key: str, loop_id: str, seq: int, k: int, t: float, x_p: Iterable[float],
               u_held: Iterable[float] | None) -> str:
-    """Tag of the plant state x_p(k) (with its time t and the held command) of loop ``loop_id``."""
-    x = list(x_p)
-    u = [] if u_held is None else list(u_held)
-    n, m = len(x), len(u)
-    fixed = _layout(f"<QQdI{n}d?I{m}d").pack(seq, k, t, n, *x, u_held is not None, m, *u)
-    return _mac(_key(key), b"st" + _text(loop_id) + fixed)
+    """Tag of the plant state x_p(k) (with its time t and the held command) of loop ``loop_id``:
+    keyed BLAKE2b over b"st", the loop id, then seq, k, t, len(x_p), x_p, whether u_held is
+    given, len(u_held), u_held."""
+    return loop_tags(key, loop_id).state(seq, k, t, list(x_p), None if u_held is None else list(u_held))
 
 
 def issuer_tag(secret: bytes, du_max, ts: float, W_x, W_u) -> str:

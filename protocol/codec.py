@@ -11,9 +11,10 @@ from __future__ import annotations
 
 import functools
 import hashlib
-import math
+from math import isfinite
 import re
 import reprlib
+import threading
 from typing import Any, Optional, Union
 
 import msgpack
@@ -224,7 +225,7 @@ def _decode(payload: Any, allowed: Optional[tuple[str, ...]]) -> ProtocolMessage
         raise ProtocolError(
             ErrorCode.BAD_ENCODING, f"payload must be bytes, got {type(payload).__name__}"
         )
-    size = memoryview(payload).nbytes
+    size = len(payload) if type(payload) is bytes else memoryview(payload).nbytes
     if size > MAX_PAYLOAD_BYTES:
         raise ProtocolError(
             ErrorCode.TOO_LARGE, f"payload is {size} bytes, limit is {MAX_PAYLOAD_BYTES}"
@@ -304,8 +305,12 @@ _HEX_AUTH = re.compile(r"[0-9a-f]{32,64}")   # fullmatch: "$" would also match b
 
 
 def _floats(v, lo: int, hi: int) -> bool:
-    return (type(v) is list and lo <= len(v) <= hi
-            and all(type(x) is float and math.isfinite(x) for x in v))
+    if type(v) is not list or not lo <= len(v) <= hi:
+        return False
+    for x in v:             # a loop: on these few entries cheaper than all() over a generator
+        if type(x) is not float or not isfinite(x):
+            return False
+    return True
 
 
 def _index(v) -> bool:
@@ -321,17 +326,42 @@ _COMMAND_KEYS = frozenset({"schema_version", "kind", "loop_id", "seq", "k", "u",
 
 
 def _fast_state(d: dict) -> bool:
+    # (the index checks inline: one call fewer each, on every state)
+    seq, k, t = d.get("seq"), d.get("k"), d.get("t")
     return (d.keys() <= _STATE_KEYS and type(d.get("loop_id")) is str and _is_identifier(d["loop_id"])
-            and _index(d.get("seq")) and _index(d.get("k")) and type(d.get("t")) is float and math.isfinite(d["t"])
+            and type(seq) is int and 0 <= seq <= MAX_INDEX and type(k) is int and 0 <= k <= MAX_INDEX
+            and type(t) is float and isfinite(t)
             and _floats(d.get("x_p"), 1, MAX_STATES)
             and (d.get("u_held") is None or _floats(d["u_held"], 1, MAX_INPUTS))
             and _auth(d.get("auth")) and (d.get("realtime") is None or type(d["realtime"]) is bool))
 
 
 def _fast_command(d: dict) -> bool:
+    seq, k = d.get("seq"), d.get("k")
     return (d.keys() <= _COMMAND_KEYS and type(d.get("loop_id")) is str and _is_identifier(d["loop_id"])
-            and _index(d.get("seq")) and _index(d.get("k")) and _floats(d.get("u"), 1, MAX_INPUTS)
-            and _auth(d.get("auth")))
+            and type(seq) is int and 0 <= seq <= MAX_INDEX and type(k) is int and 0 <= k <= MAX_INDEX
+            and _floats(d.get("u"), 1, MAX_INPUTS) and _auth(d.get("auth")))
+
+
+def decode_plant_state(payload: Any) -> Optional[dict]:
+    """The loop's lane of :func:`decode` for a plant state: its map if the message passes the
+    strict fast check that :func:`decode` applies to every plant state (bytes within the size
+    limit, the version, the kind, :func:`_fast_state`), else None. None says nothing of
+    validity: the caller then decodes with :func:`decode`, which builds the model or raises its
+    typed error. The map is what :func:`decode` would build the model from, without the model
+    (the lockstep controller reads a few fields, once)."""
+    if type(payload) is not bytes or not 0 < len(payload) <= MAX_PAYLOAD_BYTES:
+        return None
+    try:
+        d = _unpack(payload)
+    except ProtocolError:
+        return None
+    if type(d) is not dict:
+        return None
+    version = d.get("schema_version")
+    if type(version) is not int or version != PROTOCOL_VERSION or d.get("kind") != "plant_state":
+        return None
+    return d if _fast_state(d) else None
 
 
 _HOT = {"plant_state": _fast_state, "command": _fast_command}
@@ -340,37 +370,49 @@ _NO_DEFAULT = object()
 
 
 @functools.lru_cache(maxsize=8)
-def _layout_of(cls) -> Optional[tuple]:
-    """(name, default) of every field of ``cls`` in order, or None where ``model_construct``
-    does more than fill defaults (aliases, post-init)."""
+def _layout_of(cls) -> Optional[dict]:
+    """Every field of ``cls`` in order, mapped to its default (:data:`_NO_DEFAULT` where it is
+    required), or None where ``model_construct`` does more than fill defaults (aliases,
+    post-init)."""
     if cls.__pydantic_post_init__ or cls.__pydantic_root_model__ or cls.model_config.get("extra") == "allow":
         return None
-    out = []
+    out = {}
     for name, f in cls.__pydantic_fields__.items():
         if f.alias is not None or f.validation_alias is not None or f.default_factory is not None:
             return None
-        out.append((name, _NO_DEFAULT if f.is_required() else f.default))
-    return tuple(out)
+        out[name] = _NO_DEFAULT if f.is_required() else f.default
+    return out
 
 
 def _construct(cls, data: dict):
     """``cls.model_construct(**data)`` for the loop's two kinds, without its per-field alias
     look-ups (a quarter of a decode): the same ``__dict__`` (fields in order, defaults filled)
-    and fields set. ``data`` passed the fast check, so it holds field names only."""
+    and fields set. ``data`` passed the fast check, so it holds field names only, every
+    required one among them (the check asks for each): updating a copy of the layout replaces
+    every placeholder and keeps the fields' order."""
     layout = _layout_of(cls)
     if layout is None:
         return cls.model_construct(**data)
-    values = {}
-    for name, default in layout:
-        v = data.get(name, default)
-        if v is not _NO_DEFAULT:
-            values[name] = v
+    values = layout.copy()
+    values.update(data)
     m = cls.__new__(cls)
     object.__setattr__(m, "__dict__", values)
     object.__setattr__(m, "__pydantic_fields_set__", set(data))
     object.__setattr__(m, "__pydantic_extra__", None)
     object.__setattr__(m, "__pydantic_private__", None)
     return m
+
+
+_local = threading.local()
+
+
+def _packer() -> msgpack.Packer:
+    """This thread's msgpack packer (the same bytes as ``msgpack.packb(d, use_bin_type=True)``,
+    which builds a new Packer on every call: half of its time on these small maps)."""
+    p = getattr(_local, "packer", None)
+    if p is None:
+        p = _local.packer = msgpack.Packer(use_bin_type=True)
+    return p
 
 
 def encode_command(loop_id: str, seq: int, k: int, u: list, auth: Optional[str]) -> bytes:
@@ -385,7 +427,7 @@ def encode_command(loop_id: str, seq: int, k: int, u: list, auth: Optional[str])
         from .messages import Command
 
         return encode(Command(loop_id=loop_id, seq=seq, k=k, u=u, auth=auth), revalidate=False)
-    return msgpack.packb(d, use_bin_type=True)
+    return _packer().pack(d)
 
 
 def encode_state(loop_id: str, seq: int, k: int, t: float, x_p: list, u_held: Optional[list],
@@ -402,9 +444,10 @@ def encode_state(loop_id: str, seq: int, k: int, t: float, x_p: list, u_held: Op
 
         return encode(PlantState(loop_id=loop_id, seq=seq, k=k, t=t, x_p=x_p, u_held=u_held, auth=auth,
                                  realtime=realtime), revalidate=False)
-    return msgpack.packb(d, use_bin_type=True)
+    return _packer().pack(d)
 
 
+@functools.lru_cache(maxsize=1024)   # the loop's messages repeat one loop id
 def _is_identifier(value: str) -> bool:
     # fullmatch: ID_PATTERN ends in "$", which in Python also matches before a trailing newline
     return 0 < len(value) <= MAX_ID_LENGTH and _ID_RE.fullmatch(value) is not None

@@ -14,6 +14,10 @@ import threading
 
 _PATH = os.environ.get("CASCADE_WIRE_TAP") or None
 _LOCK = threading.Lock()
+#: whether the tap records (fixed at import); the loop's per-step call sites test it first, so
+#: that with the tap off they do not even build tap()'s arguments (a sample's key expression is
+#: a call into Zenoh)
+ON = _PATH is not None
 
 
 def enabled() -> bool:

@@ -5,6 +5,7 @@ import subprocess
 import sys
 
 import msgpack
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -508,3 +509,93 @@ def test_loop_encoders_and_constructor_agree_with_the_models():
     assert codec.encode_command("L-1", 3, 4, [1], None) == encode(Command(loop_id="L-1", seq=3, k=4, u=[1]))
     with pytest.raises(pydantic.ValidationError):
         codec.encode_state("L 1", 3, 4, 1.2, [0.1], None, None)
+
+
+def test_the_loops_lane_for_plant_states_takes_only_what_decode_builds_the_same():
+    """decode_plant_state (the lockstep controller's lane) returns a map only for a plant state
+    that decode() accepts, and then exactly the fields decode() builds; for anything else it says
+    None (the caller decodes the full way), and it never raises."""
+    import copy
+
+    from protocol import PlantState
+    from protocol.codec import decode_plant_state
+
+    good = {"schema_version": 1, "kind": "plant_state", "loop_id": "L-1", "seq": 3, "k": 3, "t": 0.9,
+            "x_p": [0.1, -0.2], "u_held": [0.01], "auth": "ab" * 16, "realtime": False}
+    bad_values = [None, True, 1, -1, 2**63, 1.0, math.nan, math.inf, "x", "", "L 1", "A" * 65, [], [1.0] * 51,
+                  [1], [math.nan], [True], ["1.0"], "AB" * 16, "ab" * 15, {"a": 1}, "L-1\n"]
+    variants = [good, {**good, "kind": "command"}, {**good, "schema_version": True}, {**good, "schema_version": 2}]
+    for key in list(good) + ["extra"]:
+        drop = copy.deepcopy(good)
+        drop.pop(key, None)
+        variants.append(drop)
+        for v in bad_values:
+            variants.append({**copy.deepcopy(good), key: v})
+    taken = 0
+    for var in variants:
+        payload = msgpack.packb(var, use_bin_type=True)
+        d = decode_plant_state(payload)
+        if d is None:
+            continue
+        taken += 1
+        full = decode(payload, PlantState)       # raises if the lane took what decode refuses
+        assert _fields(full) == _fields_of_map(PlantState, d), var
+    assert taken >= 5 and decode_plant_state(msgpack.packb(good)) == good
+    for junk_payload in (b"", b"\xc1", b"\x91" * 5000 + b"\xc0", bytearray(msgpack.packb(good)), memoryview(b"x"),
+                         "text", None, b"\x00" * (64 * 1024 + 1), msgpack.packb([1, 2])):
+        assert decode_plant_state(junk_payload) is None
+
+
+@settings(max_examples=500)
+@given(st.data())
+def test_the_loops_lane_never_raises_and_agrees_on_corrupted_states(data):
+    from protocol import PlantState
+    from protocol.codec import decode_plant_state
+
+    payload = bytearray(encode(PlantState(loop_id="L-1", seq=3, k=3, t=0.9, x_p=[0.1, -0.2], u_held=[0.01],
+                                          auth="ab" * 16)))
+    for _ in range(data.draw(st.integers(1, 4))):
+        payload[data.draw(st.integers(0, len(payload) - 1))] = data.draw(st.integers(0, 255))
+    d = decode_plant_state(bytes(payload))
+    if d is not None:
+        assert _fields(decode(bytes(payload), PlantState)) == _fields_of_map(PlantState, d)
+
+
+def _fields(msg) -> dict:
+    return {name: getattr(msg, name) for name in type(msg).model_fields}
+
+
+def _fields_of_map(cls, d: dict) -> dict:
+    assert set(d) <= set(cls.model_fields)
+    return {name: d[name] if name in d else f.default for name, f in cls.model_fields.items()}
+
+
+def test_loop_tags_are_the_keyed_hash_of_the_whole_message():
+    """protocol.auth's tags (LoopTags, which hashes each loop's constant prefix once) are keyed
+    BLAKE2b-128 over the documented encoding of the whole message, computed here from scratch."""
+    import hashlib
+    import random
+    import struct
+
+    from protocol.auth import LoopTags, command_tag, new_session_key, state_tag
+
+    def text(s):
+        return struct.pack("<I", len(s.encode())) + s.encode()
+
+    def mac(key, parts):
+        return hashlib.blake2b(parts, key=bytes.fromhex(key), digest_size=16).hexdigest()
+
+    rng = random.Random(5)
+    for i in range(300):
+        key, lid = new_session_key(), rng.choice(["L", "loop-7", "x" * 64])
+        u = [rng.uniform(-1, 1) for _ in range(rng.randint(0, 4))]
+        x = [rng.gauss(0, 1) for _ in range(rng.randint(1, 5))]
+        held = None if i % 3 == 0 else u
+        want_cmd = mac(key, b"cmd" + text(lid) + struct.pack(f"<QQI{len(u)}d", i, i + 1, len(u), *u))
+        hu = [] if held is None else held
+        want_st = mac(key, b"st" + text(lid) + struct.pack(f"<QQdI{len(x)}d?I{len(hu)}d", i, i, 0.1 * i, len(x), *x,
+                                                         held is not None, len(hu), *hu))
+        tags = LoopTags(key, lid)
+        assert command_tag(key, lid, i, i + 1, u) == tags.command(i, i + 1, u) == want_cmd
+        assert state_tag(key, lid, i, i, 0.1 * i, x, held) == tags.state(i, i, 0.1 * i, x, held) == want_st
+        assert state_tag(key, lid, i, i, 0.1 * i, np.array(x), None if held is None else np.array(held)) == want_st

@@ -96,3 +96,68 @@ def test_stepper_books_a_step_once_even_without_after():
         obs = bench.apply("s", obs.k, u)
         u = st(obs)
     assert st.ks == [0, 1, 2] and len(st.xs) == 3 and len(st.loop.records) == 3
+
+
+def test_the_wires_lists_step_the_loop_as_arrays_do():
+    """ControlLoop.step on the plant state's own lists (what the Zenoh lockstep loop passes) gives
+    the same commands, records and counters, bit for bit, as on arrays: with held commands that
+    match ours, that differ (counted as not applied), and with ints among the numbers."""
+    import math
+
+    import pytest
+
+    case, model, neg, make_loop = _design()
+    A, B = model.sampled.A_m, model.sampled.B_m
+    a, b = make_loop(), make_loop()
+    x = np.zeros(2)
+    for k in range(40):
+        held = a.v.copy()
+        if k in (7, 8):
+            held = held + 2e-3                     # the bench held another command
+        if k == 9:
+            held = held + 1e-13                    # within atol: applied
+        xs, hs = x.tolist(), held.tolist()
+        if k == 12:
+            hs = [int(h) if h == int(h) else h for h in hs]
+        ua, ub = a.step(k, x.copy(), held.copy()), b.step(k, xs, hs)
+        assert ua.tobytes() == ub.tobytes(), k
+        x = A @ x + B @ ua
+    for ra, rb in zip(a.records, b.records):
+        for fa, fb in zip(ra, rb):
+            assert np.array_equal(fa, fb), (ra, rb)
+    assert (a.commands_not_applied, a.infeasible_steps, a.left_C_steps) == \
+           (b.commands_not_applied, b.infeasible_steps, b.left_C_steps)
+    assert a.commands_not_applied == 2
+    for bad, msg in (([math.nan, 0.0], "plant state must be 2 finite numbers"),
+                     ([0.0, math.inf], "plant state must be 2 finite numbers")):
+        with pytest.raises(ValueError, match=msg):
+            make_loop().step(0, bad, [0.0])
+    with pytest.raises(ValueError, match="NaN or infinity"):
+        make_loop().step(0, [0.0, 0.0], [math.nan])
+    with pytest.raises(ValueError):
+        make_loop().step(0, ["a", 0.0], [0.0])
+    with pytest.raises(ValueError):
+        make_loop().step(0, [0.0, 0.0, 0.0], None)
+
+
+def test_clip_gives_numpys_floats():
+    """loop._clip, on Python floats, gives what np.minimum(np.maximum(...)) gives, NaN and signed
+    zeros included."""
+    from controller_node.loop import _clip
+
+    rng = np.random.default_rng(3)
+    special = [0.0, -0.0, np.nan, np.inf, -np.inf, 1e-300, 0.5, -0.5, 2.0, -2.0]
+    for _ in range(3000):
+        m = int(rng.integers(1, 4))
+        pick = lambda: [float(rng.choice(special)) if rng.random() < 0.4 else float(rng.normal()) for _ in range(m)]
+        du, v = pick(), pick()
+        du_max = [abs(x) if not np.isnan(x) else 1.0 for x in pick()]
+        lo = pick()
+        hi = [max(a, b) if not (np.isnan(a) or np.isnan(b)) else b for a, b in zip(lo, pick())]
+        with np.errstate(invalid="ignore"):        # inf - inf: NaN, as in the loop
+            d = np.minimum(np.maximum(np.array(du), -np.array(du_max)), np.array(du_max))
+            u = np.minimum(np.maximum(np.array(v) + d, np.array(lo)), np.array(hi))
+            want_du = u - np.array(v)
+        got_du, got_u = _clip(du, v, du_max, lo, hi)
+        assert np.array(got_u).tobytes() == u.tobytes(), (du, v, du_max, lo, hi)
+        assert np.array(got_du).tobytes() == want_du.tobytes()

@@ -152,6 +152,26 @@ def test_results_do_not_share_memory(mpcs):
     np.testing.assert_array_equal(a.plan, keep)
 
 
+def test_the_loops_unchecked_solve_gives_solve_and_an_equilibrium_changed_in_place_is_seen(mpcs):
+    """MPC._solve_raw (ControlLoop.step's way in, which writes x_e only when it is another array)
+    gives solve's plan bit for bit; solve itself always takes x_e as it is now, also after
+    _solve_raw saw the same array with other numbers, and _solve_raw after it takes a new x_e."""
+    mpc = mpcs["daqp"][0]
+    x = C.vertices()[2] * 0.5
+    xe = model.equilibrium(1, 0.1)
+    ref = mpc.solve(x, xe.copy())
+    z, status, in_C = mpc._solve_raw(x, xe)
+    assert z.tobytes() == ref.plan.ravel().tobytes() and status == ref.status and in_C == ref.in_C
+    xe[:] = model.equilibrium(1, -0.1)               # the same array, other numbers
+    want = mpc.solve(x, xe.copy()).plan
+    assert mpc.solve(x, xe).plan.tobytes() == want.tobytes()
+    assert mpc._solve_raw(x, xe)[0].tobytes() == want.ravel().tobytes()
+    with pytest.raises(ValueError, match="shape"):
+        mpc._solve_raw(x, np.zeros(2))
+    with pytest.raises(ValueError, match="NaN"):
+        mpc._solve_raw(x, np.full(3, np.nan))
+
+
 # budget -------------------------------------------------------------------------------------
 def test_budget_keeps_the_rows_it_did_not_examine(mpcs):
     full_prune = mpcs["daqp"][0]
