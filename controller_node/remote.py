@@ -287,10 +287,17 @@ class ZenohBench:
     reads the plant states from a Zenoh FIFO channel in the calling thread, and for this long
     after each command it polls without sleeping (``os.sched_yield`` between polls, so that any
     other runnable thread still gets the core). On this machine (a VM) a core that idles for
-    even 300 us comes back with cold caches: the same step then costs about 3x as long as after
-    300 us of spinning (measured in benchmarks/bench_latency.py, section ``latency``). The cost is one core kept busy while a
-    lockstep loop waits for its bench. 0 turns polling off: the loop then steps in Zenoh's
-    receive callback and the core sleeps between states.
+    even 300 us comes back with cold caches: the same step then costs about 1.5x as long as
+    after 300 us of spinning, and the whole loop about 1.13x as long (benchmarks/bench_latency.py,
+    section ``latency``, prints both). The cost is one core kept busy while a lockstep loop waits
+    for its bench. 0 turns polling off: the loop then steps in Zenoh's receive callback and the
+    core sleeps between states.
+
+    A plant state of the running lockstep loop takes a short lane (:meth:`_step_next`): its map
+    from :func:`protocol.codec.decode_plant_state`, its tag from the loop's
+    :class:`protocol.auth.LoopTags`, no message object built; a state that is not this run's
+    genuine next one takes the full rules of :meth:`_step_in_callback`, so the lane changes no
+    verdict and no counter.
     """
 
     def __init__(self, session: "zenoh.Session", keys: Keys, timeout: float = 5.0, watch: ActuatorWatch | None = None,

@@ -313,10 +313,6 @@ def _floats(v, lo: int, hi: int) -> bool:
     return True
 
 
-def _index(v) -> bool:
-    return type(v) is int and 0 <= v <= MAX_INDEX
-
-
 def _auth(v) -> bool:
     return v is None or (type(v) is str and _HEX_AUTH.fullmatch(v) is not None)
 
