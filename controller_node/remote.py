@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import queue
 import threading
 import time
@@ -29,7 +28,8 @@ from protocol.messages import DEFAULT_CONTROLLER_ID, ContractQuery, SwitchBounds
 
 from protocol.tap import ON as TAP, tap
 
-from .loop import Observation
+from .errors import ActuatorLost, ActuatorUnavailable, BenchProtocolError, RemoteError
+from .lockstep import POLL_CHANNEL, POLL_SLEEP, _Lockstep, _Run  # noqa: F401 (re-exported)
 from .negotiation import Contract, Declaration, ErrorSetAnswer
 
 __all__ = ["ActuatorLost", "ActuatorUnavailable", "RemoteError", "BenchProtocolError", "ZenohActuatorPort",
@@ -39,34 +39,7 @@ __all__ = ["ActuatorLost", "ActuatorUnavailable", "RemoteError", "BenchProtocolE
 RETRIES = 3
 BACKOFF = 0.2
 
-#: After busy_poll (protocol.cli.BUSY_POLL by default) a lockstep loop polls every POLL_SLEEP.
-POLL_SLEEP = 0.0005
-#: The lockstep loop's state channel: a FIFO, so that a flood of other peers' states holds up
-#: their own link (Zenoh's receive thread waits) instead of pushing the bench's state out.
-POLL_CHANNEL = 1024
-
 log = logging.getLogger("controller_node")
-
-
-class ActuatorUnavailable(RuntimeError):
-    """No answer from the actuator within the timeout."""
-
-
-class ActuatorLost(ActuatorUnavailable):
-    """The actuator's liveliness token went away (the node died or lost its link)."""
-
-
-class BenchProtocolError(RuntimeError):
-    """The bench sent a genuine state (its session tag checks) that breaks the sequence rules: not
-    the next k in lockstep, or k not above the last one in real time. The loop cannot go on."""
-
-
-class RemoteError(RuntimeError):
-    """The actuator refused a request; ``code`` is its machine-readable reason."""
-
-    def __init__(self, code: str, message: str):
-        super().__init__(f"actuator refused ({code}): {message}")
-        self.code = code
 
 
 def query(session: "zenoh.Session", key: str, msg, expected, timeout: float, retries: int = RETRIES,
@@ -257,21 +230,7 @@ class ZenohActuatorPort:
         return ack
 
 
-class _Run:
-    """A lockstep loop that :meth:`ZenohBench.run_lockstep` steps as each state arrives."""
-
-    __slots__ = ("loop_id", "handler", "after", "k", "progress", "done", "error", "tags")
-
-    def __init__(self, loop_id: str, handler, k: int, key: str | None = None):
-        self.loop_id, self.handler, self.k = loop_id, handler, k
-        self.tags = None if key is None else loop_tags(key, loop_id)   # the session's tags of this loop
-        self.after = getattr(handler, "after", None)   # bookkeeping once a command has left
-        self.progress = time.monotonic()      # when the last fresh state arrived
-        self.done = threading.Event()
-        self.error: BaseException | None = None
-
-
-class ZenohBench:
+class ZenohBench(_Lockstep):
     """:class:`controller_node.loop.PlantPort` over Zenoh: commands out, plant states in.
 
     Bound to this controller's contract session (:meth:`bind`, with the key the accepted contract
@@ -350,167 +309,6 @@ class ZenohBench:
             self._states.put_nowait(st)
         except queue.Full:
             self.dropped += 1          # a flood: the loop reads the newest states only anyway
-
-    def _step_next(self, run: "_Run", d: dict) -> bool:
-        """Step ``run`` on the plant state ``d`` (a map that passed the codec's fast check) if it
-        is this run's next state and genuine: what :meth:`_step_in_callback` does with it, by
-        the same rules, without building the message. False (nothing done, nothing counted)
-        for any other state: :meth:`_step_in_callback` then applies the full rules to it."""
-        seq, k, x_p, u_held = d["seq"], d["k"], d["x_p"], d.get("u_held")
-        if (d["loop_id"] != run.loop_id or run.tags is None
-                or not tag_ok(run.tags.state(seq, k, d["t"], x_p, u_held), d.get("auth"))):
-            return False
-        with self._run_lock:
-            if self._run is not run or run.done.is_set() or k != run.k + 1 or seq <= self._last_state_seq:
-                return False
-            data = self._step_locked(run, seq, k, x_p, u_held)
-        self._send(run, data)
-        return True
-
-    def _step_in_callback(self, st: PlantState) -> None:
-        """Lockstep (:meth:`run_lockstep`): the same rules as :meth:`apply`, and the next command
-        computed and published right here, on the thread that received the state (the poller, or
-        Zenoh's receive thread). The lock keeps one step at a time (states of other peers can
-        arrive on other threads); the command is published after it is released."""
-        with self._run_lock:
-            run = self._run
-            if run is None or run.done.is_set():
-                self.dropped += 1
-                return
-            try:
-                if not self._fresh(st, run.loop_id, run.k):
-                    return
-            except BenchProtocolError as exc:
-                run.error = exc
-                run.done.set()
-                return
-            data = self._step_locked(run, st.seq, st.k, st.x_p, st.u_held)
-        self._send(run, data)
-
-    def _step_locked(self, run: "_Run", seq: int, k: int, x_p: list, u_held: list | None) -> bytes | None:
-        """The step on a fresh state of ``run`` (instant k), under the run lock: the handler's
-        command, encoded, or None when the run has ended (no command, or an error for the
-        waiting thread)."""
-        self._last_state_seq = seq
-        run.progress = time.monotonic()
-        try:
-            # the message's own lists: ControlLoop.step takes them with one conversion
-            u = run.handler(Observation(k, x_p, u_held))
-            data = None if u is None else self._command(run.loop_id, k, u)
-        except BaseException as exc:     # handed to the waiting thread, raised there
-            run.error = exc
-            run.done.set()
-            return None
-        run.k = k
-        if data is None:
-            run.done.set()
-        return data
-
-    def _send(self, run: "_Run", data: bytes | None) -> None:
-        """Publish the command of a step (outside the run lock), then the handler's bookkeeping."""
-        if data is None:
-            return
-        self._put(data)
-        # Zenoh's sending thread, just woken by the put (most often on this core), gets the core
-        # now, before the bookkeeping below (tens of microseconds), not after it (benchmarks/
-        # bench_latency.py: about 5% off the loop's latency)
-        os.sched_yield()
-        if run.after is not None:
-            self._after(run)
-
-    def _after(self, run: "_Run") -> None:
-        """The handler's bookkeeping once its command has left (``handler.after``)."""
-        with self._run_lock:
-            try:
-                run.after()
-            except BaseException as exc:     # handed to the waiting thread, raised there
-                run.error = exc
-                run.done.set()
-
-    def run_lockstep(self, loop_id: str, first, handler) -> None:
-        """Run a lockstep loop from its first observation (what :meth:`reset` returned, as an
-        :class:`~controller_node.loop.Observation`): ``handler(obs)`` gives the command for
-        obs.k, or None to stop; ``handler.after()``, if it has one, is called once each command
-        has left (bookkeeping off the latency path). The first command is computed here; every
-        later one as its state arrives: with ``busy_poll``, in this thread, which polls the
-        states' channel (:meth:`_poll`); without, in the state subscriber's callback, while this
-        thread waits. Either way it raises what :meth:`apply` would (ActuatorLost,
-        ActuatorUnavailable after ``timeout`` without a fresh state, BenchProtocolError) and
-        anything the handler raised."""
-        if self.realtime is not False:
-            raise ValueError("run_lockstep needs a lockstep bench (reset first)")
-        u = handler(first)
-        if u is None:
-            return
-        run = _Run(loop_id, handler, first.k, self._key)
-        data = self._command(loop_id, first.k, u)
-        polled = None
-        if self.busy_poll > 0:
-            # the states go to a channel that this thread polls; the callback subscriber is
-            # undeclared meanwhile (a Python callback would have to take the GIL from the poller),
-            # after the channel is declared, so that the bench's route to this session never lapses
-            polled = self.session.declare_subscriber(self.keys.plant_state, zenoh.handlers.FifoChannel(POLL_CHANNEL))
-            self._sub.undeclare()
-        with self._run_lock:
-            while not self._states.empty():
-                self._states.get_nowait()
-            self._run = run
-        try:
-            self._send(run, data)
-            if polled is not None:
-                self._poll(run, polled)
-            else:
-                while not run.done.wait(0.05):
-                    self._idle_checks(run)
-        finally:
-            with self._run_lock:
-                run.done.set()
-                self._run = None
-            if polled is not None:
-                try:
-                    self._sub = self.session.declare_subscriber(self.keys.plant_state, self._on_state)
-                    polled.undeclare()
-                except Exception as exc:     # a closed session: the next reset or apply says so
-                    log.warning("could not restore the plant-state subscriber: %s", exc)
-        if run.error is not None:
-            raise run.error
-
-    def _poll(self, run: _Run, sub) -> None:
-        """:meth:`run_lockstep`'s loop with ``busy_poll``: each state from the channel is handled
-        here as :meth:`_on_state` handles it in the callback (same checks, same step); between
-        states the thread spins for ``busy_poll`` seconds after the last fresh one, then sleeps
-        POLL_SLEEP before each poll. The liveliness and timeout checks (and whether to spin) run
-        every 256 empty polls."""
-        try_recv, on_state, spin, yield_ = sub.try_recv, self._on_state, self.busy_poll, os.sched_yield
-        empty, spinning = 0, True
-        while not run.done.is_set():
-            sample = try_recv()
-            if sample is not None:
-                on_state(sample)
-                spinning = True
-                continue
-            empty += 1
-            if not empty & 255:
-                if self._idle_checks(run):
-                    return
-                spinning = time.monotonic() - run.progress <= spin
-            if spinning:
-                yield_()
-            else:
-                time.sleep(POLL_SLEEP)
-
-    def _idle_checks(self, run: _Run) -> bool:
-        """Between states of a lockstep run: raise ActuatorLost, or ActuatorUnavailable once
-        ``timeout`` has passed without a fresh state; True if the run has just ended."""
-        self._check_alive()
-        if time.monotonic() - run.progress > self.timeout:
-            with self._run_lock:
-                if run.done.is_set():
-                    return True
-                run.done.set()
-                k = run.k
-            raise ActuatorUnavailable(f"no plant state after k = {k} within {self.timeout:g} s")
-        return False
 
     def _command(self, loop_id: str, k: int, u) -> bytes:
         # (the step's command is a float64 array already: one numpy call fewer)
