@@ -24,6 +24,15 @@ from .target import TargetCalculator
 __all__ = ["ControlLoop", "StepRecord"]
 
 
+def _held_differs(held: list, ours: list) -> bool:
+    """Whether the command the bench held is not ours: not np.allclose(held, ours, rtol=0,
+    atol=1e-12), i.e. some pair neither equal (inf included) nor within atol."""
+    for a, b in zip(held, ours):
+        if not (a == b or abs(a - b) <= 1e-12):
+            return True
+    return False
+
+
 def _clip(du: list, v: list, du_max: list, u_lo: list, u_hi: list) -> tuple[list, list]:
     """The step and the command the contract allows: Delta u clipped to Delta U, then u = v +
     Delta u clipped to U, and the Delta u = u - v that leaves. Element by element as
@@ -92,10 +101,9 @@ class ControlLoop:
 
             sig = Signal(f"x{int(self.target)}", "state", int(self.target), np.zeros(1))
             self.target = TargetCalculator(self.model, self.mpc.C, [sig], margin=self.eq_margin)
-        self._plan: np.ndarray | None = None
+        self._plan: list | None = None           # the last solved plan, stacked
         self._last_request: tuple | None = None
         self._prepared: tuple | None = None      # (k, t, r, target, key) computed ahead by prepare()
-        self._vl: tuple = (None, None)           # (v, v as a list) while v is the one this loop set
         self._cl: tuple = (None, None, None)     # the contract's arrays and their lists (_contract_lists)
 
     def measure(self, x_p, v_measured) -> np.ndarray:
@@ -107,8 +115,7 @@ class ControlLoop:
         x_p = np.asarray(x_p, float).ravel()
         if v_measured is not None:
             v_measured = np.asarray(v_measured, float).reshape(m)
-            # np.allclose(v_measured, self.v, rtol=0, atol=1e-12): equal (also inf) or within atol
-            if not all(a == b or abs(a - b) <= 1e-12 for a, b in zip(v_measured.tolist(), self.v.tolist())):
+            if _held_differs(v_measured.tolist(), self.v.tolist()):
                 self.commands_not_applied += 1
             self.v = v_measured
         if x_p.shape != (n,) or not all(map(math.isfinite, x_p.tolist())):
@@ -125,36 +132,19 @@ class ControlLoop:
         n, m = self.model.dims
         if type(x_p) is list and len(x_p) == n and (
                 v_measured is None or type(v_measured) is list and len(v_measured) == m):
-            vl = self._v_list() if v_measured is None else v_measured
-            xs = x_p + vl
-            x = np.array(xs, float)           # ValueError for what is not a number, as np.asarray
+            vl = self.v.tolist() if v_measured is None else v_measured
+            x = np.array(x_p + vl, float)      # ValueError for what is not a number, as np.asarray
             if v_measured is not None:
-                # np.allclose(v_measured, self.v, rtol=0, atol=1e-12): equal (also inf) or within atol
-                exact = True
-                for a, b in zip(v_measured, self._v_list()):
-                    if a != b:
-                        exact = False
-                        if not abs(a - b) <= 1e-12:
-                            self.commands_not_applied += 1
-                            break
-                if not exact:         # (else v holds these numbers already: our command, as held)
-                    self.v = x[n:]
-                    # (the list's numbers, ints included, give the floats of the array in _clip's arithmetic)
-                    self._vl = (self.v, vl)
+                if _held_differs(v_measured, self.v.tolist()):
+                    self.commands_not_applied += 1
+                # (the list's numbers, ints included, give the floats of the array in _clip's arithmetic)
+                self.v = x[n:]
             for a in x_p:
                 if not isfinite(a):
                     raise ValueError(f"plant state must be {n} finite numbers")
             return x[:n], x, vl
         x_p = self.measure(x_p, v_measured)
         return x_p, np.concatenate([x_p, self.v]), self.v.tolist()
-
-    def _v_list(self) -> list:
-        """v as a list of floats: kept beside the array while v is the one this loop set."""
-        arr, vl = self._vl
-        if arr is not self.v:
-            vl = self.v.tolist()
-            self._vl = (self.v, vl)
-        return vl
 
     def _contract_lists(self) -> tuple:
         """(Delta u_max, u_lo, u_hi) as lists of floats, for :func:`_clip`; kept while the arrays
@@ -198,7 +188,7 @@ class ControlLoop:
         z, solved, in_C = self._solve(x, tgt.x_e, vl)
         m = len(vl)
         if solved:
-            dul = z[:m] if type(z) is list else z[:m].tolist()
+            dul = z[:m]
             self._plan = z                  # the plan, stacked: Delta u_0, Delta u_1, ... (m each)
         else:
             self.infeasible_steps += 1
@@ -206,7 +196,7 @@ class ControlLoop:
             if p is not None and len(p) > m:
                 # the shifted previous plan (Delta u_1*, ... of the last solved step)
                 p = self._plan = p[m:]
-                dul = list(p[:m])
+                dul = p[:m]
             else:
                 self._plan = None
                 dul = [0.0] * m
@@ -217,12 +207,11 @@ class ControlLoop:
         # (v is never changed in place: this loop replaces it, so the record keeps it as it is)
         self.records.append(StepRecord(k, t, x_p, self.v, np.array(dul), u, r, tgt.values, solved, in_C))
         self.v = u
-        self._vl = (u, ul)
         return u
 
     def _solve(self, x: np.ndarray, x_e: np.ndarray, vl: list) -> tuple:
         """The MPC's solve of (18) at x = (x_p, v) towards x_e as (plan, solved, in_C), the plan
-        stacked (N m values: a list, or an array where the MPC gives one). x_p is checked finite
+        stacked (a list of N m floats, None unless solved). x_p is checked finite
         by :meth:`_measure`, v (``vl``) here; then the MPC's own solve skips the checks already
         made (MPC._solve_raw, where the MPC has one: the implicit-C MPC has not)."""
         mpc = self.mpc
@@ -235,7 +224,7 @@ class ControlLoop:
                 z, _, in_C = raw(x, x_e)
                 return (None if z is None else z.tolist()), z is not None, in_C
         res = mpc.solve(x, x_e)          # raises for a non-finite v, with the MPC's own message
-        return res.plan.ravel() if res.solved else None, res.solved, res.in_C
+        return res.plan.ravel().tolist() if res.solved else None, res.solved, res.in_C
 
 
 class Observation(NamedTuple):

@@ -252,13 +252,9 @@ class MPC:
             _check_finite(x, x_e)
         self._x_e = None          # x_e is written whatever it is (the caller may change it in place) ...
         try:
-            return self._solve(x, x_e)
+            z, status, in_C = self._solve_raw(x, x_e)
         finally:
             self._x_e = None      # ... and not taken as known by the next _solve_raw
-
-    def _solve(self, x: np.ndarray, x_e: np.ndarray) -> MPCStep:
-        """:meth:`solve` without its checks, for a caller that has made them."""
-        z, status, in_C = self._solve_raw(x, x_e)
         if z is None:
             z = np.full(self.N * self.m, np.nan)
             return MPCStep(z[: self.m], False, status, in_C, z.reshape(self.N, self.m))

@@ -311,8 +311,7 @@ class ZenohBench(_Lockstep):
             self.dropped += 1          # a flood: the loop reads the newest states only anyway
 
     def _command(self, loop_id: str, k: int, u) -> bytes:
-        # (the step's command is a float64 array already: one numpy call fewer)
-        u = u.tolist() if type(u) is np.ndarray and u.dtype == np.float64 else np.asarray(u, float).tolist()
+        u = np.asarray(u, float).tolist()
         auth = None if self._key is None else loop_tags(self._key, loop_id).command(self._seq, k, u)
         data = encode_command(loop_id, self._seq, k, u, auth)   # = encode(Command(...)), checked
         self._seq += 1

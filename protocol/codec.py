@@ -443,10 +443,14 @@ def encode_state(loop_id: str, seq: int, k: int, t: float, x_p: list, u_held: Op
     return _packer().pack(d)
 
 
-@functools.lru_cache(maxsize=1024)   # the loop's messages repeat one loop id
 def _is_identifier(value: str) -> bool:
+    return 0 < len(value) <= MAX_ID_LENGTH and _id_matches(value)
+
+
+@functools.lru_cache(maxsize=1024)   # the loop's messages repeat one loop id; only ids of a valid
+def _id_matches(value: str) -> bool:  # length are kept, so a flood of long strings costs no memory
     # fullmatch: ID_PATTERN ends in "$", which in Python also matches before a trailing newline
-    return 0 < len(value) <= MAX_ID_LENGTH and _ID_RE.fullmatch(value) is not None
+    return _ID_RE.fullmatch(value) is not None
 
 
 def _field_path(loc: tuple) -> str:
