@@ -27,8 +27,12 @@ $(CHROMIUM): | $(STAMP)
 	command -v chromium >/dev/null || (command -v apt-get >/dev/null && (apt-get install -y -q chromium >/dev/null 2>&1 || (apt-get update -q >/dev/null 2>&1 && apt-get install -y -q chromium >/dev/null 2>&1))) || true
 	touch $(CHROMIUM)
 
+# two workers (pytest-xdist, one test file per worker at a time), then alone the tests marked
+# serial (they assert a timing bound that the other worker's load would blur); TEST_JOBS=1: serial
+TEST_JOBS ?= 2
 test: $(STAMP) $(CHROMIUM)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_JOBS) --dist loadfile -m "not serial"
+	$(PY) -m pytest -q -m serial
 
 reproduce: $(STAMP)
 	$(PY) -m casestudy.reproduce --out $(OUT) $(CASE_ARG)

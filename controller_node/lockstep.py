@@ -35,12 +35,13 @@ log = logging.getLogger("controller_node")
 class _Run:
     """A lockstep loop that :meth:`ZenohBench.run_lockstep` steps as each state arrives."""
 
-    __slots__ = ("loop_id", "handler", "after", "k", "progress", "done", "error", "tags")
+    __slots__ = ("loop_id", "handler", "after", "owed", "k", "progress", "done", "error", "tags")
 
     def __init__(self, loop_id: str, handler, k: int, key: str | None = None):
         self.loop_id, self.handler, self.k = loop_id, handler, k
         self.tags = None if key is None else loop_tags(key, loop_id)   # the session's tags of this loop
         self.after = getattr(handler, "after", None)   # bookkeeping once a command has left
+        self.owed: int | None = None          # the instant whose after() is still to run
         self.progress = time.monotonic()      # when the last fresh state arrived
         self.done = threading.Event()
         self.error: BaseException | None = None
@@ -65,7 +66,7 @@ class _Lockstep:
             if self._run is not run or run.done.is_set() or k != run.k + 1 or seq <= self._last_state_seq:
                 return False
             data = self._step_locked(run, seq, k, x_p, u_held)
-        self._send(run, data)
+        self._send(run, data, k)
         return True
 
     def _step_in_callback(self, st: PlantState) -> None:
@@ -86,7 +87,7 @@ class _Lockstep:
                 run.done.set()
                 return
             data = self._step_locked(run, st.seq, st.k, st.x_p, st.u_held)
-        self._send(run, data)
+        self._send(run, data, st.k)
 
     def _step_locked(self, run: "_Run", seq: int, k: int, x_p: list, u_held: list | None) -> bytes | None:
         """The step on a fresh state of ``run`` (instant k), under the run lock: the handler's
@@ -95,6 +96,12 @@ class _Lockstep:
         self._last_state_seq = seq
         run.progress = time.monotonic()
         try:
+            if run.owed is not None:
+                # the thread that sent command k has not run its after() yet, and state k + 1 is
+                # here (so command k has left): after() of k runs now, before the step of k + 1,
+                # and that thread's later _after(run, k) finds nothing owed
+                run.owed = None
+                run.after()
             # the message's own lists: ControlLoop.step takes them with one conversion
             u = run.handler(Observation(k, x_p, u_held))
             data = None if u is None else self._command(run.loop_id, k, u)
@@ -105,10 +112,13 @@ class _Lockstep:
         run.k = k
         if data is None:
             run.done.set()
+        elif run.after is not None:
+            run.owed = k
         return data
 
-    def _send(self, run: "_Run", data: bytes | None) -> None:
-        """Publish the command of a step (outside the run lock), then the handler's bookkeeping."""
+    def _send(self, run: "_Run", data: bytes | None, k: int) -> None:
+        """Publish the command of instant ``k`` (outside the run lock), then the handler's
+        bookkeeping."""
         if data is None:
             return
         self._put(data)
@@ -117,11 +127,16 @@ class _Lockstep:
         # bench_latency.py: about 5% off the loop's latency)
         os.sched_yield()
         if run.after is not None:
-            self._after(run)
+            self._after(run, k)
 
-    def _after(self, run: "_Run") -> None:
-        """The handler's bookkeeping once its command has left (``handler.after``)."""
+    def _after(self, run: "_Run", k: int) -> None:
+        """The handler's bookkeeping once the command of instant ``k`` has left
+        (``handler.after``): once per command, and before the handler's step of k + 1 (if that
+        step came first, on another thread, it ran this after() itself)."""
         with self._run_lock:
+            if run.owed != k:
+                return
+            run.owed = None
             try:
                 run.after()
             except BaseException as exc:     # handed to the waiting thread, raised there
@@ -131,8 +146,8 @@ class _Lockstep:
     def run_lockstep(self, loop_id: str, first, handler) -> None:
         """Run a lockstep loop from its first observation (what :meth:`reset` returned, as an
         :class:`~controller_node.loop.Observation`): ``handler(obs)`` gives the command for
-        obs.k, or None to stop; ``handler.after()``, if it has one, is called once each command
-        has left (bookkeeping off the latency path). The first command is computed here; every
+        obs.k, or None to stop; ``handler.after()``, if it has one, is called once for each command,
+        after it has left and before the handler's next step (bookkeeping off the latency path). The first command is computed here; every
         later one as its state arrives: with ``busy_poll``, in this thread, which polls the
         states' channel (:meth:`_poll`); without, in the state subscriber's callback, while this
         thread waits. Either way it raises what :meth:`apply` would (ActuatorLost,
@@ -145,6 +160,8 @@ class _Lockstep:
             return
         run = _Run(loop_id, handler, first.k, self._key)
         data = self._command(loop_id, first.k, u)
+        if run.after is not None:
+            run.owed = first.k
         polled = None
         if self.busy_poll > 0:
             # the states go to a channel that this thread polls; the callback subscriber is
@@ -157,7 +174,7 @@ class _Lockstep:
                 self._states.get_nowait()
             self._run = run
         try:
-            self._send(run, data)
+            self._send(run, data, first.k)
             if polled is not None:
                 self._poll(run, polled)
             else:

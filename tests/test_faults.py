@@ -691,6 +691,46 @@ def test_lockstep_loop_stepped_in_the_callback_keeps_every_rule(busy_poll):
         fb.close()
 
 
+def test_after_runs_once_per_command_and_before_the_next_step():
+    """The race that a loaded machine makes (seen with two test workers): state k + 1 arrives and
+    is stepped on another thread before the thread that sent command k has run its after(). The
+    step then runs after() of k first, and the sender's late after() does nothing; every command
+    gets exactly one after(), in order, and none before its command was put."""
+    from controller_node.lockstep import _Lockstep, _Run
+
+    events = []
+
+    class Handler:
+        def __call__(self, obs):
+            events.append(f"step {obs.k}")
+            return [0.0]
+
+        def after(self):
+            events.append("after")
+
+    class Bench(_Lockstep):
+        def __init__(self):
+            self._run_lock, self._last_state_seq = threading.Lock(), 0
+
+        def _command(self, loop_id, k, u):
+            return f"command {k}".encode()
+
+        def _put(self, data):
+            events.append(f"put {data.decode()}")
+
+    b = Bench()
+    run = _Run("L", Handler(), 0)
+    run.owed = 0                                          # command 0 has left, its after() not run yet
+    data = b._step_locked(run, 1, 1, [0.0, 0.0], None)    # state 1, stepped on the other thread
+    assert events == ["after", "step 1"] and run.owed == 1
+    b._after(run, 0)                                      # the sender's late after() of command 0
+    assert events == ["after", "step 1"]
+    b._send(run, data, 1)
+    assert events == ["after", "step 1", "put command 1", "after"] and run.owed is None
+    b._after(run, 1)                                      # nothing is booked twice
+    assert len(events) == 4
+
+
 def test_busy_polling_changes_no_command(actuator):
     """Busy polling (``--busy-poll-ms``, both nodes) is only about when a thread looks for the next
     message: the same lockstep loop, polled on both sides, on one side or on none, gives the same

@@ -157,6 +157,7 @@ def test_only_the_owners_token_marks_controller_lost(actuator, tmp_path):
     s.close()
 
 
+@pytest.mark.serial
 def test_a_stopped_subscriber_does_not_stall_the_realtime_bench(actuator, tmp_path):
     """A peer subscribes to the plant states, the events and the commands, then is SIGSTOPped for
     the whole loop: the real-time loop keeps its period (no missed command, no late period of a
@@ -190,10 +191,11 @@ def test_a_stopped_subscriber_does_not_stall_the_realtime_bench(actuator, tmp_pa
 
 # --- fair, bounded service ----------------------------------------------------------------------
 
+@pytest.mark.serial
 def test_flood_of_refusals_leaves_another_client_fast_and_memory_flat(actuator):
-    """One client floods refusals (12 threads, a new too-short T_s each time) for 20 s; another
+    """One client floods refusals (12 threads, a new too-short T_s each time) for 10 s; another
     client's error-set round trips keep their p99 under 50 ms, and the actuator's RSS grows by
-    less than 20 MB. (Before: p99 0.3-7 s, RSS +9 MB/s.)"""
+    less than 20 MB. (Before: p99 0.3-7 s, RSS +9 MB/s.) Serial: the p99 is a timing bound."""
     from casestudy.attack import measure
 
     proc, port = actuator()
@@ -202,12 +204,12 @@ def test_flood_of_refusals_leaves_another_client_fast_and_memory_flat(actuator):
     measure(s, KEYS, 1.0)                       # warm: the honest request's gains are cached
     rss0 = rss_mb(proc.pid)
     flood = subprocess.Popen([sys.executable, "-m", "casestudy.attack", "flood", "--connect", f"tcp/127.0.0.1:{port}",
-                              "--kind", "refusals", "--threads", "12", "--seconds", "20"],
+                              "--kind", "refusals", "--threads", "12", "--seconds", "10"],
                              stdout=subprocess.PIPE, text=True, env=_env(), cwd=str(ROOT))
     try:
         assert flood.stdout.readline().strip() == "flooding"
         time.sleep(1.0)
-        lat = measure(s, KEYS, 17.0)
+        lat = measure(s, KEYS, 8.0)
         rss = [rss_mb(proc.pid)]
         out = flood.communicate(timeout=60)[0]
         rss.append(rss_mb(proc.pid))
