@@ -24,6 +24,7 @@ from protocol.auth import command_tag, new_session_key, request_tag, tag_ok
 from protocol.cli import BUSY_POLL, checked_busy_poll
 from protocol.codec import encode_state
 from protocol.tap import ON as TAP, tap
+from protocol.trace import ON as TRACE, mark
 
 from .bench_loop import BenchLoop, Session
 
@@ -180,6 +181,8 @@ class BenchQueryables:
         # the command's arrival, as the floor's ping-pong times its pong: before decoding and checks
         # (BenchLoop.latency takes it only for a command that passes them)
         received = time.perf_counter()
+        if TRACE:
+            mark("B_recv")
         data = sample.payload.to_bytes() if len(sample.payload) <= MAX_PAYLOAD_BYTES else b""
         if TAP:
             tap("actuator", "sub-in", sample.key_expr, data)
@@ -325,6 +328,8 @@ class BenchQueryables:
         if TAP:
             tap("actuator", "put", self.keys.plant_state, data)
         loop.published_at = time.perf_counter()
+        if TRACE:
+            mark("B_pub")
         try:
             self._state_pub.put(data)
         except Exception:

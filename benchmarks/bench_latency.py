@@ -13,8 +13,10 @@
   at most 2x the floor. The rounds interleave the ping-pongs and the loops (all processes stay
   up), so that they see the same machine state. Also printed: the same ping-pong with a hand-off to each side's main
   thread (a queue), the way the loop ran before it stepped in the subscriber callback.
-* one ControlLoop.step in this process, back to back, after spinning 300 us and after sleeping
-  300 us: what a core that sleeps between two messages costs (why both nodes busy-poll).
+* one ControlLoop.step in this process, back to back, after spinning 300 us (without and with
+  sched_yield, as the pollers spin) and after sleeping 300 us: what a core that sleeps between
+  two messages costs (why both nodes busy-poll); and the same for the controller's codec path
+  around the step (the state's decode and tag, the command's tag and encoding).
 * real-time loop: the same contract on a ``--realtime`` bench (T_s = 0.3 s on the wall clock),
   ``--rt-steps`` steps; its deadline misses (BenchReport.deadline_misses) and missing commands.
 """
@@ -22,6 +24,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import subprocess
 import sys
@@ -223,12 +226,17 @@ class Loops:
 
 def cold_step(loops: Loops, steps: int = 300, gap: float = 300e-6) -> dict[str, float]:
     """Median time of one ControlLoop.step (``loops``' contract, in this process) after ``gap``
-    seconds of sleeping, of spinning, and of nothing between the steps: what a core that sleeps
-    between two messages costs the next step."""
+    seconds of sleeping, of spinning, of spinning with ``os.sched_yield`` (as the nodes' pollers
+    do), and of nothing between the steps: what a core that sleeps between two messages costs
+    the next step."""
+    from protocol.auth import loop_tags, new_session_key, tag_ok
+    from protocol.codec import decode_plant_state, encode_command, encode_state
+
     A, B = loops.model.sampled.A_m, loops.model.sampled.B_m   # the sampled plant (5)
+    tags = loop_tags(new_session_key(), "cold-step")
     out = {}
-    for mode in ("warm", "sleep", "spin"):
-        times, loop, x = [], None, None
+    for mode in ("warm", "sleep", "spin", "yield"):
+        times, codec, loop, x = [], [], None, None
         for k in range(steps):
             if k % 34 == 0:
                 loop, x = loops.control_loop(), np.zeros(A.shape[0])
@@ -238,11 +246,27 @@ def cold_step(loops: Loops, steps: int = 300, gap: float = 300e-6) -> dict[str, 
                 end = time.perf_counter() + gap
                 while time.perf_counter() < end:
                     pass
+            elif mode == "yield":
+                end = time.perf_counter() + gap
+                while time.perf_counter() < end:
+                    os.sched_yield()
+            xl, vl = x.tolist(), loop.v.tolist()
+            data = encode_state("cold-step", k, k % 34, k * 0.3, xl, vl, tags.state(k, k % 34, k * 0.3, xl, vl))
             t = time.perf_counter()
-            u = loop.step(k % 34, x.tolist(), loop.v.tolist())     # the lists, as the Zenoh loop passes them
-            times.append(time.perf_counter() - t)
+            # the controller's codec path on a state: its fast decode and tag, then the command's
+            d = decode_plant_state(data)
+            tag_ok(tags.state(d["seq"], d["k"], d["t"], d["x_p"], d["u_held"]), d["auth"])
+            t1 = time.perf_counter()
+            u = loop.step(k % 34, xl, vl)     # the lists, as the Zenoh loop passes them
+            t2 = time.perf_counter()
+            ul = u.tolist()
+            encode_command("cold-step", k, k % 34, ul, tags.command(k, k % 34, ul))
+            t3 = time.perf_counter()
+            times.append(t2 - t1)
+            codec.append((t1 - t) + (t3 - t2))
             x = A @ x + B @ u
         out[mode] = statistics.median(times)
+        out[mode + "-codec"] = statistics.median(codec)
     return out
 
 
@@ -294,8 +318,11 @@ def main(argv=None) -> int:
     print("  (loop: the median over the loops of each loop's median and of each loop's p99; busy polling keeps a "
           "core busy while a loop runs, see --busy-poll-ms)")
     print(f"  one ControlLoop.step in one process: {cs['warm'] * 1e6:.0f} us back to back, "
-          f"{cs['spin'] * 1e6:.0f} us after spinning 300 us, {cs['sleep'] * 1e6:.0f} us after sleeping 300 us "
-          f"({cs['sleep'] / cs['spin']:.1f}x: what busy polling saves each step)")
+          f"{cs['spin'] * 1e6:.0f} us after spinning 300 us ({cs['yield'] * 1e6:.0f} us with sched_yield), "
+          f"{cs['sleep'] * 1e6:.0f} us after sleeping 300 us "
+          f"({cs['sleep'] / cs['spin']:.1f}x: what busy polling saves each step); its codec path (the state's decode "
+          f"and tag, the command's tag and encoding) {cs['warm-codec'] * 1e6:.1f}, {cs['spin-codec'] * 1e6:.1f} "
+          f"({cs['yield-codec'] * 1e6:.1f}), {cs['sleep-codec'] * 1e6:.1f} us")
     rt = Loops(realtime=True)
     try:
         r = rt.run(1, args.rt_steps)[0]

@@ -17,6 +17,7 @@ import zenoh
 
 from protocol import PlantState
 from protocol.auth import loop_tags, tag_ok
+from protocol.trace import ON as TRACE, mark
 
 from .errors import ActuatorUnavailable, BenchProtocolError
 from .loop import Observation
@@ -62,6 +63,8 @@ class _Lockstep:
         if (d["loop_id"] != run.loop_id or run.tags is None
                 or not tag_ok(run.tags.state(seq, k, d["t"], x_p, u_held), d.get("auth"))):
             return False
+        if TRACE:
+            mark("C_tag")
         with self._run_lock:
             if self._run is not run or run.done.is_set() or k != run.k + 1 or seq <= self._last_state_seq:
                 return False

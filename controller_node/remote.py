@@ -27,6 +27,7 @@ from protocol.auth import loop_tags, request_tag, state_tag, tag_ok
 from protocol.messages import DEFAULT_CONTROLLER_ID, ContractQuery, SwitchBoundsReply, SwitchBoundsRequest
 
 from protocol.tap import ON as TAP, tap
+from protocol.trace import ON as TRACE, mark
 
 from .errors import ActuatorLost, ActuatorUnavailable, BenchProtocolError, RemoteError
 from .lockstep import POLL_CHANNEL, POLL_SLEEP, _Lockstep, _Run  # noqa: F401 (re-exported)
@@ -287,6 +288,8 @@ class ZenohBench(_Lockstep):
         self._controller_id, self._key = controller_id, session_key
 
     def _on_state(self, sample) -> None:
+        if TRACE:
+            mark("C_got")
         data = sample.payload.to_bytes()
         if TAP:
             tap("controller", "sub-in", sample.key_expr, data)
@@ -295,6 +298,8 @@ class ZenohBench(_Lockstep):
             # the loop's lane: a well-formed state of this run, genuine and the next one, is
             # stepped from its map; anything else (or a full check's verdict) takes the full way
             d = decode_plant_state(data)
+            if TRACE:
+                mark("C_dec")
             if d is not None and self._step_next(run, d):
                 return
         try:
@@ -311,16 +316,22 @@ class ZenohBench(_Lockstep):
             self.dropped += 1          # a flood: the loop reads the newest states only anyway
 
     def _command(self, loop_id: str, k: int, u) -> bytes:
+        if TRACE:
+            mark("C_step")
         u = np.asarray(u, float).tolist()
         auth = None if self._key is None else loop_tags(self._key, loop_id).command(self._seq, k, u)
         data = encode_command(loop_id, self._seq, k, u, auth)   # = encode(Command(...)), checked
         self._seq += 1
+        if TRACE:
+            mark("C_enc")
         return data
 
     def _put(self, data: bytes) -> None:
         if TAP:
             tap("controller", "put", self.keys.command, data)
         self._pub.put(data)
+        if TRACE:
+            mark("C_sent")
 
     def _genuine(self, st: PlantState) -> bool:
         key = self._key
