@@ -114,17 +114,17 @@ def chain(switches, t0: float, t1: float) -> tuple[str, ...]:
 
 
 def _traced(run, pids):
-    """Run ``run()`` with the tracing on, from an empty trace: (the trace's text, the thread ids
-    of the processes ``pids``); ``run``'s result is kept in ``_traced.result``."""
+    """Run ``run()`` with the tracing on, from an empty trace: (its result, the trace's text, the
+    thread ids of the processes ``pids``)."""
     _write("tracing_on", "0")
     _write("trace", "")
     _write("tracing_on", "1")
     try:
-        _traced.result = run()
+        result = run()
     finally:
         _write("tracing_on", "0")
     tids = {int(t) for pid in pids for t in os.listdir(f"/proc/{pid}/task")}
-    return (TRACEFS / "trace").read_text(), tids
+    return result, (TRACEFS / "trace").read_text(), tids
 
 
 def _floor(pp, n: int) -> None:
@@ -132,6 +132,7 @@ def _floor(pp, n: int) -> None:
     as its pong arrives (F_recv), in this side's callback, as make bench times them."""
     import threading
 
+    from bench_latency import PAYLOAD
     from protocol.trace import mark
 
     left, done = [n], threading.Event()
@@ -144,19 +145,13 @@ def _floor(pp, n: int) -> None:
             done.set()
             return
         mark("F_send")
-        pp.pub.put(bl_payload())
+        pp.pub.put(PAYLOAD)
 
     pp._on = on_pong
     mark("F_send")
-    pp.pub.put(bl_payload())
+    pp.pub.put(PAYLOAD)
     if not done.wait(30):
         raise RuntimeError("the floor's ping-pong stalled")
-
-
-def bl_payload() -> bytes:
-    import bench_latency as bl
-
-    return bl.PAYLOAD
 
 
 def main(argv=None) -> int:
@@ -193,10 +188,8 @@ def main(argv=None) -> int:
         for ev in EVENTS:
             _write(f"events/{ev}/enable", "1")
         if pp is not None:
-            floor_text, floor_tids = _traced(lambda: _floor(pp, args.floor), (os.getpid(), pp.echo.pid))
-        reports, tids = None, None
-        text, tids = _traced(lambda: loops.run(args.loops, args.steps), (os.getpid(), loops.act.pid))
-        reports = _traced.result
+            _, floor_text, floor_tids = _traced(lambda: _floor(pp, args.floor), (os.getpid(), pp.echo.pid))
+        reports, text, tids = _traced(lambda: loops.run(args.loops, args.steps), (os.getpid(), loops.act.pid))
     finally:
         for ev in EVENTS:
             _write(f"events/{ev}/enable", saved_events[ev])

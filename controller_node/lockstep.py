@@ -149,13 +149,13 @@ class _Lockstep:
     def run_lockstep(self, loop_id: str, first, handler) -> None:
         """Run a lockstep loop from its first observation (what :meth:`reset` returned, as an
         :class:`~controller_node.loop.Observation`): ``handler(obs)`` gives the command for
-        obs.k, or None to stop; ``handler.after()``, if it has one, is called once for each command,
-        after it has left and before the handler's next step (bookkeeping off the latency path). The first command is computed here; every
-        later one as its state arrives: with ``busy_poll``, in this thread, which polls the
-        states' channel (:meth:`_poll`); without, in the state subscriber's callback, while this
-        thread waits. Either way it raises what :meth:`apply` would (ActuatorLost,
-        ActuatorUnavailable after ``timeout`` without a fresh state, BenchProtocolError) and
-        anything the handler raised."""
+        obs.k, or None to stop; ``handler.after()``, if it has one, is called once for each
+        command, after it has left and before the handler's next step (bookkeeping off the
+        latency path). The first command is computed here; every later one as its state
+        arrives: with ``busy_poll``, in this thread, which polls the states' channel
+        (:meth:`_poll`); without, in the state subscriber's callback, while this thread waits.
+        Either way it raises what :meth:`apply` would (ActuatorLost, ActuatorUnavailable after
+        ``timeout`` without a fresh state, BenchProtocolError) and anything the handler raised."""
         if self.realtime is not False:
             raise ValueError("run_lockstep needs a lockstep bench (reset first)")
         u = handler(first)
