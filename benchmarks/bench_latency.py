@@ -39,6 +39,7 @@ sys.path.insert(0, str(ROOT))
 
 from casestudy.demo import free_port, start_actuator, stop  # noqa: E402
 from protocol.session import make_config, open_session  # noqa: E402
+from protocol.trace import ON as TRACE, mark  # noqa: E402
 
 ECHO = r'''
 import queue, sys, threading
@@ -131,7 +132,9 @@ class PingPong:
             self.q.put(sample.payload.to_bytes())
 
     def measure(self, n: int) -> list[float]:
-        """``n`` round trips, in seconds."""
+        """``n`` round trips, in seconds. With ``CASCADE_TRACE=1`` (benchmarks/trace_loop.py
+        --floor), the callback modes write a kernel trace marker as each ping leaves (F_send)
+        and as its pong arrives (F_recv), outside the timed interval."""
         times: list[float] = []
         if self.mode == "main":       # "poll": this side as in "callback"
             for _ in range(n):
@@ -145,14 +148,20 @@ class PingPong:
 
         def on_pong(sample):
             times.append(time.perf_counter() - sent[0])
+            if TRACE:
+                mark("F_recv")
             if len(times) >= n:
                 self._on = None
                 done.set()
                 return
+            if TRACE:
+                mark("F_send")
             sent[0] = time.perf_counter()
             self.pub.put(PAYLOAD)
 
         self._on = on_pong
+        if TRACE:
+            mark("F_send")
         sent[0] = time.perf_counter()
         self.pub.put(PAYLOAD)
         if not done.wait(30):

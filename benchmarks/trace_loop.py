@@ -127,33 +127,6 @@ def _traced(run, pids):
     return result, (TRACEFS / "trace").read_text(), tids
 
 
-def _floor(pp, n: int) -> None:
-    """``n`` round trips of the floor's ping-pong with a marker as each ping leaves (F_send) and
-    as its pong arrives (F_recv), in this side's callback, as make bench times them."""
-    import threading
-
-    from bench_latency import PAYLOAD
-    from protocol.trace import mark
-
-    left, done = [n], threading.Event()
-
-    def on_pong(sample):
-        mark("F_recv")
-        left[0] -= 1
-        if left[0] <= 0:
-            pp._on = None
-            done.set()
-            return
-        mark("F_send")
-        pp.pub.put(PAYLOAD)
-
-    pp._on = on_pong
-    mark("F_send")
-    pp.pub.put(PAYLOAD)
-    if not done.wait(30):
-        raise RuntimeError("the floor's ping-pong stalled")
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--loops", type=int, default=3, help="traced loops (default 3)")
@@ -188,7 +161,8 @@ def main(argv=None) -> int:
         for ev in EVENTS:
             _write(f"events/{ev}/enable", "1")
         if pp is not None:
-            _, floor_text, floor_tids = _traced(lambda: _floor(pp, args.floor), (os.getpid(), pp.echo.pid))
+            # (PingPong.measure marks each ping's F_send and each pong's F_recv when tracing)
+            _, floor_text, floor_tids = _traced(lambda: pp.measure(args.floor), (os.getpid(), pp.echo.pid))
         reports, text, tids = _traced(lambda: loops.run(args.loops, args.steps), (os.getpid(), loops.act.pid))
     finally:
         for ev in EVENTS:

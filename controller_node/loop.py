@@ -10,7 +10,6 @@ to Delta U and U so that the command itself still honours the contract.
 
 from __future__ import annotations
 
-import math
 from math import isfinite
 from dataclasses import dataclass, field
 from typing import Callable, NamedTuple
@@ -118,7 +117,7 @@ class ControlLoop:
             if _held_differs(v_measured.tolist(), self.v.tolist()):
                 self.commands_not_applied += 1
             self.v = v_measured
-        if x_p.shape != (n,) or not all(map(math.isfinite, x_p.tolist())):
+        if x_p.shape != (n,) or not all(map(isfinite, x_p.tolist())):
             raise ValueError(f"plant state must be {n} finite numbers")
         return x_p
 

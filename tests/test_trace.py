@@ -63,7 +63,8 @@ def test_trace_of_a_real_loop_shows_every_stage():
     if why is not None:
         pytest.skip(why)
     before = _tracing_state()
-    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "trace_loop.py"), "--loops", "1", "--steps", "12"],
+    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "trace_loop.py"), "--loops", "1", "--steps", "12",
+                          "--floor", "50"],
                          cwd=ROOT, capture_output=True, text=True, timeout=180)
     assert out.returncode == 0, out.stderr[-3000:]
     assert _tracing_state() == before
@@ -79,6 +80,7 @@ def test_trace_of_a_real_loop_shows_every_stage():
     whole = values["bench put -> command at the bench (what make bench measures)"]
     assert values["of which the controller (arrival -> after its put)"] < whole
     assert re.search(r"state's hop: median \d+ context switches; most common threads: \S", text), text
+    assert re.search(r"The floor, traced: 50 round trips, median [\d.]+ us, \d+ context switches", text), text
 
 
 def test_trace_loop_says_why_it_cannot_trace():
