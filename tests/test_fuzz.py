@@ -1529,9 +1529,12 @@ def test_fuzz_controller_subscribers(node, tmp_path):
     try:
         # The closed loop lasts some 50 ms in lockstep; if the scheduler kept the flood thread off
         # the CPU for all of it, nothing was tested, so run again (at most 3 times), never pass.
+        # The same when the forged states sent while it ran were still queued behind the flood's
+        # payloads when it ended (seen once on a loaded machine, two test workers): they then
+        # reached no loop, and none was counted.
         for n in range(3):
             fuzzed, during_loop, forged_in_loop = attempt(tmp_path / f"fuzzed{n}")
-            if during_loop and forged_in_loop:
+            if during_loop and forged_in_loop and fuzzed["forged_states_dropped"] > 0:
                 break
     finally:
         watch.undeclare()
