@@ -9,7 +9,8 @@ folder) and keeps an actuator node and the vehicle case's 0.3 degree contract up
 steps on each side, the sides alternating which goes first, and prints the median of B/A over
 the rounds: a change is measured against its own baseline on the same machine state, which moves
 more between runs than most changes do (docs/latency.md). ``--env-a``/``--env-b`` set variables
-for one side (e.g. ``ZENOH_RUNTIME`` or ``BP=0`` for the bench's ``--busy-poll-ms``).
+for one side (e.g. ``ZENOH_RUNTIME``, ``BP=0`` for both nodes' ``--busy-poll-ms 0``, or ``LOOP_CPU=0``
+for the controller's ``--loop-cpu 0``, the actuator node then on the other CPUs).
 """
 
 from __future__ import annotations
@@ -35,7 +36,8 @@ def worker(tree: str) -> int:
     pin_blas_threads()
     import bench_latency as bl
 
-    loops = bl.Loops(False, float(os.environ.get("BP", "5")))
+    cpu = os.environ.get("LOOP_CPU", "")
+    loops = bl.Loops(False, float(os.environ.get("BP", "5")), **({"loop_cpu": int(cpu)} if cpu else {}))
     try:
         loops.run(1, 34)
         print("ready", flush=True)

@@ -12,7 +12,9 @@
   (BenchReport.latency_median / latency_p99; the median over the loops of each). Target: median
   at most 2x the floor. The rounds interleave the ping-pongs and the loops (all processes stay
   up), so that they see the same machine state. Also printed: the same ping-pong with a hand-off to each side's main
-  thread (a queue), the way the loop ran before it stepped in the subscriber callback.
+  thread (a queue), the way the loop ran before it stepped in the subscriber callback; the same loop with
+  ``--busy-poll-ms 0``, and with ``--loop-cpu`` (the controller's polling thread alone on the first CPU, the
+  actuator node on the others; where this process may run on two CPUs or more), each beside the floor.
 * one ControlLoop.step in this process, back to back, after spinning 300 us (without and with
   sched_yield, as the pollers spin) and after sleeping 300 us: what a core that sleeps between
   two messages costs (why both nodes busy-poll); and the same for the controller's codec path
@@ -183,7 +185,7 @@ class Loops:
     """An actuator node (lockstep or real time) with the vehicle case's 0.3 degree contract
     agreed; :meth:`run` runs closed loops and returns the bench's reports."""
 
-    def __init__(self, realtime: bool, busy_poll_ms: float = 5.0):
+    def __init__(self, realtime: bool, busy_poll_ms: float = 5.0, loop_cpu: int | None = None):
         from controller_node.mpc import MPC
         from controller_node.negotiation import negotiate
         from controller_node.plant import load_case
@@ -195,8 +197,11 @@ class Loops:
         self.case = case = load_case(cases / "vehicle_steering.toml")
         keys = Keys()
         port = free_port()
+        # with loop_cpu (the controller's --loop-cpu), the actuator node runs on the other CPUs
+        cpus = None if loop_cpu is None else os.sched_getaffinity(0) - {loop_cpu}
         self.act = start_actuator(port, cases / "steering_actuator.toml", cases / "vehicle_steering.toml",
-                                  extra=(["--realtime"] if realtime else []) + ["--busy-poll-ms", f"{busy_poll_ms:g}"])
+                                  extra=(["--realtime"] if realtime else []) + ["--busy-poll-ms", f"{busy_poll_ms:g}"],
+                                  cpus=cpus)
         self.s = open_session(make_config(None, ["tcp/127.0.0.1:0"], [f"tcp/127.0.0.1:{port}"]))
         assert wait_for_liveliness(self.s, keys.liveliness, 10)
         self.model = case.plant.sampled(case.ts).incremental()
@@ -204,7 +209,7 @@ class Loops:
         self.neg = negotiate(p, self.model, case.y_max, case.u_max, case.du_max_list[2])
         p.accept(self.neg.contract)
         self.mpc = MPC(self.neg.constraints, self.neg.rci.C, case.Q, case.R, case.horizon)
-        self.bench = ZenohBench(self.s, keys, timeout=5, busy_poll=busy_poll_ms / 1000)
+        self.bench = ZenohBench(self.s, keys, timeout=5, busy_poll=busy_poll_ms / 1000, loop_cpu=loop_cpu)
         self.bench.bind(p.controller_id, p.session_key)
         self.n = 0
 
@@ -289,9 +294,14 @@ def main(argv=None) -> int:
 
     pin_blas_threads()      # as both nodes do (make bench does it as well)
     trips = {m: [] for m in ("callback", "main", "poll")}
-    reps = {"loop-polled": [], "loop-callback": []}
+    reps = {"loop-polled": [], "loop-callback": [], "loop-cpu": []}
     pp = {m: PingPong(m, f"latency/{m}") for m in trips}
     loops = {"loop-polled": Loops(realtime=False), "loop-callback": Loops(realtime=False, busy_poll_ms=0)}
+    cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    if len(cpus) >= 2:      # --loop-cpu: the loop's polling thread alone on the first CPU
+        loops["loop-cpu"] = Loops(realtime=False, loop_cpu=cpus[0])
+    else:
+        del reps["loop-cpu"]
     try:
         for _ in range(args.rounds):          # interleaved, so that all of them see the same machine state
             for m, p in pp.items():
@@ -307,6 +317,7 @@ def main(argv=None) -> int:
     stats = {m: (statistics.median(v), float(np.percentile(v, 99))) for m, v in trips.items()}
     for name, rs in reps.items():
         stats[name] = (statistics.median(r.latency_median for r in rs), statistics.median(r.latency_p99 for r in rs))
+    pinned = "loop-cpu" in stats
     n = len(reps["loop-polled"])
     print(f"Loop latency beside Zenoh's floor, one run, {args.rounds} interleaved rounds "
           "(target: lockstep median <= 2x the floor)")
@@ -316,6 +327,9 @@ def main(argv=None) -> int:
             (f"raw pub/sub ping-pong, the echo polls its channel ({len(trips['poll'])} trips)", "poll"),
             (f"lockstep loop, state published -> command received, busy polling ({n} x 34)", "loop-polled"),
             (f"lockstep loop, the same with --busy-poll-ms 0 on both nodes ({n} x 34)", "loop-callback")]
+    if pinned:
+        rows.append((f"lockstep loop, busy polling, --loop-cpu {cpus[0]} (actuator node on the other CPUs) "
+                     f"({n} x 34)", "loop-cpu"))
     for label, key in rows:
         med, p99 = stats[key]
         print(f"  {label:78} {med * 1e6:6.0f}us {p99 * 1e6:6.0f}us")
@@ -323,6 +337,12 @@ def main(argv=None) -> int:
     (l_med, l_p99), (c_med, c_p99) = stats["loop-polled"], stats["loop-callback"]
     print(f"  lockstep / floor: median {l_med / f_med:.2f}x, p99 {l_p99 / f_p99:.2f}x   "
           f"(without busy polling: median {c_med / f_med:.2f}x, p99 {c_p99 / f_p99:.2f}x)")
+    if pinned:
+        p_med, p_p99 = stats["loop-cpu"]
+        print(f"  lockstep with --loop-cpu {cpus[0]} / floor: median {p_med / f_med:.2f}x, p99 {p_p99 / f_p99:.2f}x   "
+              f"(against busy polling alone: {p_med / l_med:.2f}x)")
+    else:
+        print("  (--loop-cpu not measured: this process may run on one CPU only)")
     print(f"  lockstep / ping-pong with a polling echo: median {l_med / q_med:.2f}x, p99 {l_p99 / q_p99:.2f}x")
     print("  (loop: the median over the loops of each loop's median and of each loop's p99; busy polling keeps a "
           "core busy while a loop runs, see --busy-poll-ms)")

@@ -134,9 +134,19 @@ def main(argv=None) -> int:
     ap.add_argument("--floor", type=int, default=0, metavar="N",
                     help="also trace N round trips of the raw ping-pong floor (default 0: none)")
     ap.add_argument("--keep", type=Path, help="also write the raw trace here")
+    ap.add_argument("--loop-cpu", type=int, metavar="N",
+                    help="the controller's polling thread alone on CPU N (controller-node run --loop-cpu), the "
+                         "actuator node on the other CPUs")
     args = ap.parse_args(argv)
     if args.loops < 1 or args.steps < 2 or args.floor < 0:
         ap.error("--loops must be >= 1, --steps >= 2 and --floor >= 0")
+    if args.loop_cpu is not None:
+        from controller_node.loop_core import checked_loop_cpu
+
+        try:
+            checked_loop_cpu(args.loop_cpu, 0.005, "--loop-cpu")
+        except ValueError as exc:
+            ap.error(str(exc))
     why = tracefs_ready()
     if why is not None:
         print(f"trace_loop: cannot trace here: {why}", file=sys.stderr)
@@ -153,7 +163,7 @@ def main(argv=None) -> int:
     saved = {name: _read(name) for name in ("tracing_on", "buffer_size_kb")}
     saved_events = {ev: _read(f"events/{ev}/enable") for ev in EVENTS}
     pp = bl.PingPong("callback", "latency/trace") if args.floor else None
-    loops = bl.Loops(realtime=False)
+    loops = bl.Loops(realtime=False, loop_cpu=args.loop_cpu)
     floor_text = None
     try:
         loops.run(2, args.steps)                    # warm up, untraced

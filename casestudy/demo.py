@@ -38,9 +38,14 @@ def _env() -> dict:
     return env
 
 
-def start_node(cmd: list[str], env=None, timeout: float = 30.0, name: str = "actuator-node") -> subprocess.Popen:
-    """Start a node process; returns it once it prints its "serving" line."""
+def start_node(cmd: list[str], env=None, timeout: float = 30.0, name: str = "actuator-node",
+               cpus=None) -> subprocess.Popen:
+    """Start a node process; returns it once it prints its "serving" line. ``cpus``: the CPUs it
+    may run on (as ``taskset -c``; Linux), e.g. to keep it off a controller's ``--loop-cpu``."""
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env or _env())
+    if cpus is not None:
+        # at once, before the node starts any thread (they inherit it); the threads are checked below
+        os.sched_setaffinity(proc.pid, cpus)
     ready = threading.Event()
 
     def pump():
@@ -53,14 +58,21 @@ def start_node(cmd: list[str], env=None, timeout: float = 30.0, name: str = "act
         proc.kill()
         err = proc.stderr.read() if proc.stderr else ""
         raise RuntimeError(f"{name} did not start within {timeout:g} s: {err.strip()[-500:]}")
+    if cpus is not None:
+        for tid in os.listdir(f"/proc/{proc.pid}/task"):
+            try:
+                os.sched_setaffinity(int(tid), cpus)
+            except ProcessLookupError:       # a thread that has just ended
+                pass
     return proc
 
 
-def start_actuator(port: int, actuator: Path, case: Path, extra=(), env=None, timeout: float = 30.0):
-    """Start ``actuator-node serve`` on tcp/127.0.0.1:port; returns the process once it serves."""
+def start_actuator(port: int, actuator: Path, case: Path, extra=(), env=None, timeout: float = 30.0, cpus=None):
+    """Start ``actuator-node serve`` on tcp/127.0.0.1:port; returns the process once it serves
+    (on ``cpus`` only, if given: :func:`start_node`)."""
     cmd = [sys.executable, "-m", "actuator_node", "serve", "--actuator", str(actuator), "--bench-case", str(case),
            "--listen", f"tcp/127.0.0.1:{port}", "--log-level", "WARNING", *extra]
-    return start_node(cmd, env, timeout)
+    return start_node(cmd, env, timeout, cpus=cpus)
 
 
 def stop(proc: subprocess.Popen, timeout: float = 10.0) -> int:

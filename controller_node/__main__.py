@@ -96,10 +96,26 @@ def build_parser() -> argparse.ArgumentParser:
                      help="with --view: keep serving the page this long after the run ends (default 0)")
     add_zenoh_args(run)
     add_busy_poll_arg(run, "the bench's next plant state")
+    run.add_argument("--loop-cpu", type=_cpu_arg, metavar="N",
+                     help="while a lockstep loop runs, give its polling thread CPU N alone (this process's other "
+                          "threads are moved off it) and let it spin without yielding; keep other busy processes "
+                          "off CPU N too (e.g. taskset -c 1 actuator-node serve ...). Linux, two CPUs or more, "
+                          "--busy-poll-ms > 0 (docs/latency.md, 'A CPU for the loop')")
     from .selection_cli import add_parser as _add_select
 
     _add_select(sub)   # controller-node select (several suppliers: docs/selection.md)
     return ap
+
+
+def _cpu_arg(s: str) -> int:
+    """An argparse ``type``: a CPU number (an integer >= 0)."""
+    try:
+        cpu = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a CPU number: {s!r}") from None
+    if cpu < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {s}")
+    return cpu
 
 
 EXIT_NO_ACTUATOR = 3
@@ -270,6 +286,12 @@ def cmd_run(args) -> int:
         raise ConfigError("--designs switching: holds two contracts of one actuator; not with --state-dir or a "
                           "composite case")
     busy_poll = busy_poll_seconds(args)
+    from .loop_core import checked_loop_cpu
+
+    try:
+        loop_cpu = checked_loop_cpu(args.loop_cpu, busy_poll, "--loop-cpu")
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     view = None
@@ -319,7 +341,7 @@ def cmd_run(args) -> int:
             port = ZenohActuatorPort(session, keys, args.timeout, retries=args.retries,
                                      controller_id=args.controller_id)
         bench = ZenohBench(session, keys, args.timeout, watch=watch, busy_wait=args.wait,
-                           busy_poll=busy_poll)
+                           busy_poll=busy_poll, loop_cpu=loop_cpu)
         if view is not None:
             from .view import ViewedActuatorPort, ViewedPlantPort
 

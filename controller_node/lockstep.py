@@ -21,6 +21,7 @@ from protocol.trace import ON as TRACE, mark
 
 from .errors import ActuatorUnavailable, BenchProtocolError
 from .loop import Observation
+from .loop_core import LoopCore
 
 __all__ = ["POLL_SLEEP", "POLL_CHANNEL"]
 
@@ -50,7 +51,7 @@ class _Run:
 
 class _Lockstep:
     """ZenohBench's lockstep loop; the attributes and methods it uses (``session``, ``keys``,
-    ``busy_poll``, ``timeout``, ``realtime``, ``_run``, ``_run_lock``, ``_states``, ``_sub``,
+    ``busy_poll``, ``loop_cpu``, ``timeout``, ``realtime``, ``_run``, ``_run_lock``, ``_states``, ``_sub``,
     ``_last_state_seq``, ``dropped``, ``_key``, ``_on_state``, ``_fresh``, ``_command``,
     ``_put``, ``_check_alive``) are ZenohBench's."""
 
@@ -179,7 +180,11 @@ class _Lockstep:
         try:
             self._send(run, data, first.k)
             if polled is not None:
-                self._poll(run, polled)
+                if self.loop_cpu is None:
+                    self._poll(run, polled, os.sched_yield)
+                else:
+                    with LoopCore(self.loop_cpu) as core:    # alone on its CPU: nobody to yield to
+                        self._poll(run, polled, None if core.pinned else os.sched_yield)
             else:
                 while not run.done.wait(0.05):
                     self._idle_checks(run)
@@ -196,13 +201,15 @@ class _Lockstep:
         if run.error is not None:
             raise run.error
 
-    def _poll(self, run: _Run, sub) -> None:
+    def _poll(self, run: _Run, sub, yield_) -> None:
         """:meth:`run_lockstep`'s loop with ``busy_poll``: each state from the channel is handled
         here as :meth:`_on_state` handles it in the callback (same checks, same step); between
         states the thread spins for ``busy_poll`` seconds after the last fresh one, then sleeps
         POLL_SLEEP before each poll. The liveliness and timeout checks (and whether to spin) run
-        every 256 empty polls."""
-        try_recv, on_state, spin, yield_ = sub.try_recv, self._on_state, self.busy_poll, os.sched_yield
+        every 256 empty polls. ``yield_`` (``os.sched_yield``) runs between two polls, so that
+        the threads that share this core still get it; None (a core of its own, ``loop_cpu``):
+        none, but for one yield with each check."""
+        try_recv, on_state, spin = sub.try_recv, self._on_state, self.busy_poll
         empty, spinning = 0, True
         while not run.done.is_set():
             sample = try_recv()
@@ -215,10 +222,12 @@ class _Lockstep:
                 if self._idle_checks(run):
                     return
                 spinning = time.monotonic() - run.progress <= spin
-            if spinning:
-                yield_()
-            else:
+                if yield_ is None:
+                    os.sched_yield()      # (insurance, should anything share the loop's CPU)
+            if not spinning:
                 time.sleep(POLL_SLEEP)
+            elif yield_ is not None:
+                yield_()
 
     def _idle_checks(self, run: _Run) -> bool:
         """Between states of a lockstep run: raise ActuatorLost, or ActuatorUnavailable once

@@ -31,6 +31,7 @@ from protocol.trace import ON as TRACE, mark
 
 from .errors import ActuatorLost, ActuatorUnavailable, BenchProtocolError, RemoteError
 from .lockstep import POLL_CHANNEL, POLL_SLEEP, _Lockstep, _Run  # noqa: F401 (re-exported)
+from .loop_core import checked_loop_cpu
 from .negotiation import Contract, Declaration, ErrorSetAnswer
 
 __all__ = ["ActuatorLost", "ActuatorUnavailable", "RemoteError", "BenchProtocolError", "ZenohActuatorPort",
@@ -253,6 +254,13 @@ class ZenohBench(_Lockstep):
     for its bench. 0 turns polling off: the loop then steps in Zenoh's receive callback and the
     core sleeps between states.
 
+    ``loop_cpu`` (a CPU number, default None): while a polled lockstep loop runs, its polling
+    thread has that CPU alone (:class:`controller_node.loop_core.LoopCore`: the process's other
+    threads are moved off it for the run) and spins without yielding. Keep other busy processes
+    off that CPU too (the actuator node of a bench on the same machine: ``taskset``). On this
+    2-CPU VM it takes the loop's latency to 0.85x-0.94x (benchmarks/bench_latency.py prints both;
+    docs/latency.md). It needs Linux, two CPUs or more, and ``busy_poll`` > 0.
+
     A plant state of the running lockstep loop takes a short lane (:meth:`_step_next`): its map
     from :func:`protocol.codec.decode_plant_state`, its tag from the loop's
     :class:`protocol.auth.LoopTags`, no message object built; a state that is not this run's
@@ -261,12 +269,13 @@ class ZenohBench(_Lockstep):
     """
 
     def __init__(self, session: "zenoh.Session", keys: Keys, timeout: float = 5.0, watch: ActuatorWatch | None = None,
-                 busy_wait: float = 30.0, busy_poll: float = BUSY_POLL):
+                 busy_wait: float = 30.0, busy_poll: float = BUSY_POLL, loop_cpu: int | None = None):
         self.session, self.keys, self.timeout = session, keys, timeout
         self.watch = watch
         #: how long :meth:`reset` waits while another controller's loop holds the bench
         self.busy_wait = busy_wait
         self.busy_poll = checked_busy_poll(busy_poll)
+        self.loop_cpu = checked_loop_cpu(loop_cpu, self.busy_poll)
         self._states: "queue.Queue[PlantState]" = queue.Queue(maxsize=1024)
         self.dropped = 0
         self.forged = 0

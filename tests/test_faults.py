@@ -735,7 +735,9 @@ def test_busy_polling_changes_no_command(actuator):
     """Busy polling (``--busy-poll-ms``, both nodes) is only about when a thread looks for the next
     message: the same lockstep loop, polled on both sides, on one side or on none, gives the same
     commands bit for bit, the bench applies every one (no stale, no missing, no breach), and its
-    latency is measured in every case."""
+    latency is measured in every case. So does the polling thread on a CPU of its own
+    (``loop_cpu``, where this process may run on two CPUs or more): it steps the loop on that CPU
+    alone, and has its CPUs back afterwards."""
     from controller_node.loop import ControlLoop, drive
     from controller_node.mpc import MPC
     from protocol.session import wait_for_liveliness
@@ -752,20 +754,33 @@ def test_busy_polling_changes_no_command(actuator):
             neg = negotiate(p, model, case.y_max, case.u_max, case.du_max_list[2])
             p.accept(neg.contract)
             mpc = MPC(neg.constraints, neg.rci.C, case.Q, case.R, case.horizon)
-            for ctl_poll in (0.005, 0.0):
-                zb = ZenohBench(s, KEYS, timeout=5, busy_poll=ctl_poll)
+            cpus = sorted(os.sched_getaffinity(0))
+            pinned = [(0.005, cpus[0])] if len(cpus) >= 2 and bench_ms else []
+            for ctl_poll, cpu in [(0.005, None), (0.0, None), *pinned]:
+                zb = ZenohBench(s, KEYS, timeout=5, busy_poll=ctl_poll, loop_cpu=cpu)
                 zb.bind(p.controller_id, p.session_key)
                 loop = ControlLoop(mpc, model, case.reference, case.ref_index, neg.contract.u_lo, neg.contract.u_hi,
                                    case.ts)
-                lid = f"poll-{bench_ms}-{int(ctl_poll * 1000)}"
+                seen, step = [], loop.step
+
+                def on_cpu(k, x_p, v, step=step, seen=seen):
+                    seen.append(os.sched_getaffinity(0))
+                    return step(k, x_p, v)
+
+                loop.step = on_cpu
+                lid = f"poll-{bench_ms}-{int(ctl_poll * 1000)}-{cpu}"
                 trace = drive(loop, zb, lid, 40)
                 rep = zb.report(lid)
                 zb.close()
                 assert rep.steps == 40 and rep.stale_commands == 0 and rep.missing_commands == 0
                 assert rep.contract_breaches == 0 and rep.violations == 0 and rep.latency_median > 0
-                runs[(bench_ms, ctl_poll)] = trace["u"]
+                if cpu is not None:     # the first step runs before the loop polls; every later one on the CPU
+                    assert len(seen) == 40 and all(c == {cpu} for c in seen[1:]), seen
+                    assert os.sched_getaffinity(0) == set(cpus)
+                runs[(bench_ms, ctl_poll, cpu)] = trace["u"]
         finally:
             s.close()
+    assert any(key[2] is not None for key in runs) == (len(os.sched_getaffinity(0)) >= 2)
     first = next(iter(runs.values()))
     assert first.shape == (40, 1) and np.ptp(first) > 0           # the loop did move the command
     for key, u in runs.items():
