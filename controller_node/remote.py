@@ -258,7 +258,7 @@ class ZenohBench(_Lockstep):
     thread has that CPU alone (:class:`controller_node.loop_core.LoopCore`: the process's other
     threads are moved off it for the run) and spins without yielding. Keep other busy processes
     off that CPU too (the actuator node of a bench on the same machine: ``taskset``). On this
-    2-CPU VM it takes the loop's latency to 0.85x-0.94x (benchmarks/bench_latency.py prints both;
+    2-CPU VM it takes the loop's latency to about 0.9x (benchmarks/bench_latency.py prints both;
     docs/latency.md). It needs Linux, two CPUs or more, and ``busy_poll`` > 0.
 
     A plant state of the running lockstep loop takes a short lane (:meth:`_step_next`): its map
