@@ -276,6 +276,7 @@ class ZenohBench(_Lockstep):
         self.busy_wait = busy_wait
         self.busy_poll = checked_busy_poll(busy_poll)
         self.loop_cpu = checked_loop_cpu(loop_cpu, self.busy_poll)
+        self._said_realtime = False        # the warning that loop_cpu does nothing in real time, said once
         self._states: "queue.Queue[PlantState]" = queue.Queue(maxsize=1024)
         self.dropped = 0
         self.forged = 0
@@ -402,6 +403,10 @@ class ZenohBench(_Lockstep):
         if st.loop_id != loop_id or st.k != 0 or not self._genuine(st):
             raise RemoteError("BAD_VALUE", "bench reset answered for another loop, or without the session's tag")
         self.realtime = bool(st.realtime)
+        if self.realtime and self.loop_cpu is not None and not self._said_realtime:
+            self._said_realtime = True
+            log.warning("loop_cpu %d: the bench runs in real time; only a lockstep loop polls, so this loop "
+                        "runs without a CPU of its own", self.loop_cpu)
         self._last_state_seq = st.seq
         return st
 

@@ -565,8 +565,8 @@ class _FakeLockstepBench:
     ``on_command(self, cmd)``, which publishes states made by :meth:`state`. ``ctl`` is a
     controller-side session connected to it."""
 
-    def __init__(self, key: str, on_command):
-        self.key, self.seq = key, 100
+    def __init__(self, key: str, on_command, realtime: bool = False):
+        self.key, self.seq, self.realtime = key, 100, realtime
         port = free_port()
         self.fake = zenoh.open(make_config(None, [f"tcp/127.0.0.1:{port}"], None))
         self.ctl = zenoh_session(port)
@@ -590,7 +590,8 @@ class _FakeLockstepBench:
         with q:
             self.seq = 100
             lid = decode(q.payload.to_bytes(), LoopStart).loop_id
-            q.reply(q.key_expr, encode(PlantState(loop_id=lid, seq=100, k=0, t=0.0, x_p=[0.0, 0.0], realtime=False,
+            q.reply(q.key_expr, encode(PlantState(loop_id=lid, seq=100, k=0, t=0.0, x_p=[0.0, 0.0],
+                                                  realtime=self.realtime,
                                                   auth=state_tag(self.key, lid, 100, 0, 0.0, [0.0, 0.0], None))))
 
     def close(self) -> None:
@@ -811,6 +812,27 @@ def test_bench_command_reader_ends_with_the_service():
         peer.close()
         s.close()
     assert not reader.is_alive()
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="loop_cpu needs two CPUs")
+def test_loop_cpu_says_once_that_a_real_time_bench_does_not_use_it(caplog):
+    """loop_cpu pins only a lockstep loop's polling thread: against a bench that runs in real time,
+    the first reset says so in the log (once), and nothing is pinned."""
+    key = new_session_key()
+    fb = _FakeLockstepBench(key, lambda fb, cmd: None, realtime=True)
+    cpus = sorted(os.sched_getaffinity(0))
+    zb = ZenohBench(fb.ctl, KEYS, timeout=2, loop_cpu=cpus[0])
+    zb.bind("controller", key)
+    time.sleep(1.0)
+    try:
+        with caplog.at_level("WARNING", logger="controller_node"):
+            for lid in ("R1", "R2"):
+                assert zb.reset(lid).realtime is True and zb.realtime is True
+        assert caplog.text.count("the bench runs in real time") == 1, caplog.text
+        assert os.sched_getaffinity(0) == set(cpus)
+    finally:
+        zb.close()
+        fb.close()
 
 
 def test_polling_sleeps_once_the_bench_is_slow():

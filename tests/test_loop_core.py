@@ -131,8 +131,8 @@ def _run(*args):
 ])
 def test_loop_cpu_flag_is_checked_before_anything_runs(args, needle):
     """A bad --loop-cpu is one line on stderr and status 2, before any session opens."""
-    if not CPUS and needle.startswith("--loop-cpu "):
-        pytest.skip("needs sched_getaffinity")
+    if len(CPUS) < 2 and needle.startswith("--loop-cpu "):
+        pytest.skip("needs two CPUs: on one, the CLI refuses --loop-cpu for that first")
     out = _run(*args)
     assert out.returncode == 2, out
     lines = out.stderr.strip().splitlines()
