@@ -294,14 +294,13 @@ def main(argv=None) -> int:
 
     pin_blas_threads()      # as both nodes do (make bench does it as well)
     trips = {m: [] for m in ("callback", "main", "poll")}
-    reps = {"loop-polled": [], "loop-callback": [], "loop-cpu": []}
+    reps = {"loop-polled": [], "loop-callback": []}
     pp = {m: PingPong(m, f"latency/{m}") for m in trips}
     loops = {"loop-polled": Loops(realtime=False), "loop-callback": Loops(realtime=False, busy_poll_ms=0)}
     cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
     if len(cpus) >= 2:      # --loop-cpu: the loop's polling thread alone on the first CPU
         loops["loop-cpu"] = Loops(realtime=False, loop_cpu=cpus[0])
-    else:
-        del reps["loop-cpu"]
+        reps["loop-cpu"] = []
     try:
         for _ in range(args.rounds):          # interleaved, so that all of them see the same machine state
             for m, p in pp.items():

@@ -142,9 +142,10 @@ def main(argv=None) -> int:
         ap.error("--loops must be >= 1, --steps >= 2 and --floor >= 0")
     if args.loop_cpu is not None:
         from controller_node.loop_core import checked_loop_cpu
+        from protocol.cli import BUSY_POLL
 
         try:
-            checked_loop_cpu(args.loop_cpu, 0.005, "--loop-cpu")
+            checked_loop_cpu(args.loop_cpu, BUSY_POLL, "--loop-cpu")     # the busy polling of Loops
         except ValueError as exc:
             ap.error(str(exc))
     why = tracefs_ready()

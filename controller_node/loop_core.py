@@ -47,21 +47,21 @@ def checked_loop_cpu(cpu, busy_poll: float, name: str = "loop_cpu") -> int | Non
     if not _can_pin():
         raise ValueError(f"{name}: this platform cannot pin a thread to a CPU (needs Linux's sched_setaffinity "
                          "and /proc/self/task); run without it")
-    allowed = os.sched_getaffinity(0)
-    if cpu not in allowed:
-        raise ValueError(f"{name} {cpu}: not among the CPUs this process may run on "
-                         f"({_cpu_list(allowed)}); pick one of them")
-    if len(allowed) < 2:
-        raise ValueError(f"{name} {cpu}: this process may run on one CPU only ({_cpu_list(allowed)}); the loop "
-                         "needs one for its polling thread and another for Zenoh's threads")
+    _check_cpus(cpu, os.sched_getaffinity(0), "this process", name)
     if not busy_poll > 0:
         raise ValueError(f"{name} needs busy polling (busy_poll > 0, --busy-poll-ms): without it the loop steps "
                          "in Zenoh's receive threads, which are not pinned")
     return cpu
 
 
-def _cpu_list(cpus) -> str:
-    return ",".join(map(str, sorted(cpus)))
+def _check_cpus(cpu: int, cpus: set, who: str, name: str = "loop_cpu") -> None:
+    """ValueError unless ``cpu`` is among the CPUs ``who`` may run on (``cpus``) and another is left."""
+    listed = ",".join(map(str, sorted(cpus)))
+    if cpu not in cpus:
+        raise ValueError(f"{name} {cpu}: not among the CPUs {who} may run on ({listed}); pick one of them")
+    if len(cpus) < 2:
+        raise ValueError(f"{name} {cpu}: {who} may run on one CPU only ({listed}); the loop needs one for its "
+                         "polling thread and another for Zenoh's threads")
 
 
 def _threads() -> list[int]:
@@ -98,10 +98,11 @@ class LoopCore:
             return self
         me = threading.get_native_id()
         mine = os.sched_getaffinity(0)
-        if self.cpu not in mine or len(mine) < 2:
+        try:
+            _check_cpus(self.cpu, mine, "the polling thread")
+        except ValueError:
             _ACTIVE.release()
-            raise ValueError(f"loop_cpu {self.cpu}: the polling thread may run on {_cpu_list(mine)} only; "
-                             "the loop needs that CPU and at least one more")
+            raise
         self.pinned = True
         self._me, self._saved = me, {me: mine}
         try:
