@@ -4,7 +4,7 @@
   convergence test with one ``linprog`` per row (what sets-notes.md measured at about 0.5 s).
 * ``maximal_rci_old``: the exact method as it was before issue 7 (item 3), kept verbatim in
   behaviour and self-contained (its own Chebyshev LP, qhull reduction and Fourier-Motzkin), so that
-  later changes to ``controller_node.polytope`` do not speed it up: a Chebyshev LP and a fresh qhull
+  later changes to ``controller_node.core.sets.polytope`` do not speed it up: a Chebyshev LP and a fresh qhull
   call for every new set, the certificate's vertices x rows x rows array, one LP per vertex for
   several inputs, no budget.
 * The unpruned condensed QP is ``MPC(..., prune=False)``.
@@ -16,8 +16,11 @@ import numpy as np
 from scipy.optimize import linprog
 from scipy.spatial import HalfspaceIntersection, QhullError
 
-from controller_node.invariance import ConstraintSet, _inflated, _lift
-from controller_node.polytope import Polytope, fourier_motzkin
+from controller_node.core.constraints import ConstraintSet
+from controller_node.core.rci.exact import _inflated
+from controller_node.core.rci.steps import lift
+from controller_node.core.sets.hull import fourier_motzkin
+from controller_node.core.sets.polytope import Polytope
 
 __all__ = ["maximal_rci_lp", "maximal_rci_old", "certify_rci_old"]
 
@@ -44,7 +47,7 @@ def maximal_rci_lp(cs: ConstraintSet, max_iter: int = 500, tol: float = 1e-9) ->
     P = Polytope.from_halfspaces(A, b)
     C = Polytope(*_lp_reduce(P.A, P.b))
     for _ in range(max_iter):
-        A_l, b_l = _lift(cs, C, W)
+        A_l, b_l = lift(cs, C, W)
         A, b = fourier_motzkin(*(lambda P: (P.A, P.b))(Polytope.from_halfspaces(A_l, b_l)), n)
         P = Polytope.from_halfspaces(np.vstack([A, C.A]), np.r_[b, C.b])
         Cn = Polytope(*_lp_reduce(P.A, P.b))
@@ -154,7 +157,7 @@ def maximal_rci_old(cs: ConstraintSet, max_iter: int = 500, conv_tol: float = 1e
     V = r[2] if r is not None and r[3] else None
     for _ in range(max_iter):
         C = Polytope(A, b)
-        A_l, b_l = _lift(cs, C, W_it)
+        A_l, b_l = lift(cs, C, W_it)
         pA, pb = _old_project_inputs(A_l, b_l, n, hint)
         sA, sb = _normalise(np.vstack([pA, A]), np.concatenate([pb, b]))
         if np.min(sb - sA @ hint) < 0.05 * r_hint:
@@ -172,7 +175,7 @@ def maximal_rci_old(cs: ConstraintSet, max_iter: int = 500, conv_tol: float = 1e
 
 def certify_rci_old(cs: ConstraintSet, C: Polytope) -> float:
     """The old certificate: a (vertices, rows, rows) array for scalar Delta u, else one LP per vertex."""
-    A_l, b_l = _lift(cs, C, cs.W_x)
+    A_l, b_l = lift(cs, C, cs.W_x)
     n = cs.model.n
     V = _old_vertices(C.A, C.b)
     Gx, Gu = A_l[:, :n], A_l[:, n:]

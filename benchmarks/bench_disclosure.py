@@ -41,10 +41,15 @@ from protocol.cli import pin_blas_threads  # noqa: E402
 
 pin_blas_threads()
 
-from actuator_node.disclosure import Disclosure  # noqa: E402
-from actuator_node.model import load_actuator  # noqa: E402
-from casestudy.disclosure_fit import consistent_set, fit_second_order, is_consistent, replies_for  # noqa: E402
-from controller_node.case import load_case  # noqa: E402
+from actuator_node.core.disclosure import Disclosure  # noqa: E402
+from actuator_node.files import load_actuator  # noqa: E402
+from casestudy.disclosure_fit import (  # noqa: E402
+    consistent_set,
+    fit_second_order,
+    is_consistent,
+    replies_for,
+)
+from controller_node.design.case import load_case  # noqa: E402
 
 
 def run(quick: bool = False, requests: int | None = None) -> list[dict]:
@@ -91,9 +96,9 @@ def cost_rows() -> list[dict]:
     """Per setting and contract of the vehicle case: the agreed Delta U and the reachable range of
     the first reference (yaw rate), negotiated in-process through LocalActuatorPort with the
     setting's disclosure control."""
-    from actuator_node.port import LocalActuatorPort
-    from controller_node.design import negotiate_design, signal_widths
-    from controller_node.target import TargetCalculator
+    from actuator_node.core.port import LocalActuatorPort
+    from controller_node.core.mpc.target import TargetCalculator
+    from controller_node.design.build import negotiate_design, signal_widths
 
     case = load_case(ROOT / "cases" / "vehicle_steering.toml")
     act = load_actuator(ROOT / "cases" / "steering_actuator.toml")

@@ -32,11 +32,13 @@ from protocol.cli import pin_blas_threads  # noqa: E402
 
 pin_blas_threads()
 
-import actuator_node.error_sets as es  # noqa: E402
 from timing import median_time  # noqa: E402
-from actuator_node.model import ActuatorModel, load_actuator  # noqa: E402
-from controller_node.plant import load_case  # noqa: E402
-from protocol.config import ConfigError  # noqa: E402
+
+import actuator_node.core.error_sets as es  # noqa: E402
+from actuator_node.core.errors import RequestError  # noqa: E402
+from actuator_node.core.model import ActuatorModel
+from actuator_node.files import load_actuator  # noqa: E402
+from controller_node.design.case import load_case  # noqa: E402
 
 TS = 0.3
 TARGET_HORIZON = 11_610
@@ -44,12 +46,12 @@ REFUSE_TARGET_MS = 10.0
 
 
 def old_l1_impulse_sums(Ls, Abar, R, ts=None):
-    """The per-step loop of actuator_node.error_sets before issue 7 (the baseline), verbatim but for
+    """The per-step loop of actuator_node.core.error_sets before issue 7 (the baseline), verbatim but for
     the unused ``ts`` argument and the refusal texts."""
     n = Abar.shape[0]
     rho = float(np.max(np.abs(np.linalg.eigvals(Abar))))
     if not rho < es.MAX_SPECTRAL_RADIUS:
-        raise ConfigError("ts: the actuator is too slow for this sampling period")
+        raise RequestError("ts: the actuator is too slow for this sampling period")
     P = np.eye(n)
     S_b = 0.0
     for _ in range(es.MAX_HORIZON):
@@ -59,7 +61,7 @@ def old_l1_impulse_sums(Ls, Abar, R, ts=None):
         if q <= 0.5:
             break
     else:
-        raise ConfigError("actuator too slow for this ts: |Abar_a^t| does not decay within the horizon cap")
+        raise RequestError("actuator too slow for this ts: |Abar_a^t| does not decay within the horizon cap")
     K = S_b / (1.0 - q)
     Lall = np.vstack(Ls)
     scale = np.linalg.norm(Lall, axis=1)[:, None] * np.linalg.norm(R, axis=0)[None, :] * K
@@ -74,7 +76,7 @@ def old_l1_impulse_sums(Ls, Abar, R, ts=None):
         if np.all(tail <= np.maximum(es.TAIL_REL_TOL * total, es.TAIL_ABS_TOL)):
             break
     else:
-        raise ConfigError("actuator too slow for this ts: impulse response does not decay within the horizon cap")
+        raise RequestError("actuator too slow for this ts: impulse response does not decay within the horizon cap")
     cuts = np.cumsum([0] + [L.shape[0] for L in Ls])
     sums = [(total + tail)[i:j] for i, j in zip(cuts[:-1], cuts[1:])]
     tails = [tail[i:j] for i, j in zip(cuts[:-1], cuts[1:])]
@@ -110,7 +112,7 @@ def refuse_time(fn, repeat: int) -> tuple[float, str]:
         nonlocal msg
         try:
             fn()
-        except ConfigError as exc:
+        except RequestError as exc:
             msg = str(exc)
             return
         raise AssertionError("not refused")

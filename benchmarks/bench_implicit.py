@@ -46,16 +46,20 @@ from threadpoolctl import threadpool_limits
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))   # the tests' random systems
 
-from actuator_node.error_sets import error_sets  # noqa: E402
-from actuator_node.model import load_actuator  # noqa: E402
-from controller_node.constraints import Limits, constraint_set  # noqa: E402
-from controller_node.implicit import TubeMPC, certify_implicit, implicit_rci, max_equilibrium  # noqa: E402
-from controller_node.invariance import RCIBudget, RCIError, build_constraints, maximal_rci  # noqa: E402
-from controller_node.invariance import max_equilibrium as explicit_max_equilibrium  # noqa: E402
-from controller_node.mpc import MPC  # noqa: E402
-from controller_node.plant import Plant, load_case  # noqa: E402
-from controller_node.polytope import PolytopeError  # noqa: E402
 from helpers import random_cs  # noqa: E402  (tests/helpers.py: the same systems as tests/test_implicit.py)
+
+from actuator_node.core.error_sets import error_sets  # noqa: E402
+from actuator_node.files import load_actuator  # noqa: E402
+from controller_node.core.constraints import Limits, build_constraints, constraint_set  # noqa: E402
+from controller_node.core.model import Plant
+from controller_node.core.mpc.mpc import MPC  # noqa: E402
+from controller_node.core.mpc.tube_mpc import TubeMPC
+from controller_node.core.rci.exact import maximal_rci
+from controller_node.core.rci.result import RCIBudget, RCIError  # noqa: E402
+from controller_node.core.rci.tube import implicit_rci
+from controller_node.core.rci.tube_certificate import certify_implicit
+from controller_node.core.sets.base import PolytopeError  # noqa: E402
+from controller_node.design.case import load_case  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 log = logging.getLogger("bench_implicit")
@@ -171,7 +175,7 @@ def compare(label, cs, Q, R, e, samples: int, exact_seconds: float, rng) -> dict
         return row
     eq = []
     for s in (1.0, -1.0):
-        a, b_ = max_equilibrium(im.C, s * e), explicit_max_equilibrium(C_ex, s * e)
+        a, b_ = im.C.max_along(s * e), C_ex.max_along(s * e)
         eq.append(a / b_ if b_ > 0 else np.nan)
     row["eq_ratio"] = min(eq)
     x0, _ = C_ex.chebyshev()
@@ -322,8 +326,8 @@ def bench_large(exact_seconds: float) -> list[dict]:
 def cascade_cs(n_p: int, m: int, unstable: bool, seed: int):
     """The constraint set of bench_pipeline's random cascade (as its _random_job builds it, without
     the negotiation: the first Delta u_max asked for), with Q and R."""
+    from actuator_node.core.model import ActuatorModel
     from benchmarks.bench_pipeline import random_cascade
-    from actuator_node.model import ActuatorModel
 
     r = random_cascade(n_p, m, unstable, seed)
     act = ActuatorModel.from_matrices(r["Aa"], r["Ba"], r["Ca"], None, -r["u"] * 2, r["u"] * 2)

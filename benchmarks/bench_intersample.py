@@ -18,12 +18,13 @@ import sys
 import time
 from pathlib import Path
 
-from actuator_node.model import load_actuator
-from actuator_node.port import LocalActuatorPort
-from controller_node.case import load_case
-from controller_node.design import INTERSAMPLE_GRID, model_for, rci_for
-from controller_node.negotiation import negotiate
-from controller_node.target import TargetCalculator
+from actuator_node.core.port import LocalActuatorPort
+from actuator_node.files import load_actuator
+from controller_node.core.mpc.target import TargetCalculator
+from controller_node.core.negotiation import negotiate
+from controller_node.design.build import model_for, rci_for
+from controller_node.design.case import load_case
+from controller_node.design.kinds import INTERSAMPLE_GRID
 
 ROOT = Path(__file__).resolve().parent.parent
 CASES = {"vehicle_steering": "steering_actuator", "servo": "servo_actuator",

@@ -39,9 +39,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from casestudy.demo import free_port, start_actuator, stop  # noqa: E402
+from casestudy.processes import free_port, start_actuator, stop  # noqa: E402
 from protocol.session import make_config, open_session  # noqa: E402
-from protocol.trace import ON as TRACE, mark  # noqa: E402
+from protocol.trace import ON as TRACE  # noqa: E402
+from protocol.trace import mark
 
 ECHO = r'''
 import queue, sys, threading
@@ -186,11 +187,12 @@ class Loops:
     agreed; :meth:`run` runs closed loops and returns the bench's reports."""
 
     def __init__(self, realtime: bool, busy_poll_ms: float = 5.0, loop_cpu: int | None = None):
-        from controller_node.mpc import MPC
-        from controller_node.negotiation import negotiate
-        from controller_node.plant import load_case
-        from controller_node.remote import ZenohActuatorPort, ZenohBench
-        from protocol import Keys
+        from controller_node.core.mpc.mpc import MPC
+        from controller_node.core.negotiation import negotiate
+        from controller_node.design.case import load_case
+        from controller_node.node.bench import ZenohBench
+        from controller_node.node.remote import ZenohActuatorPort
+        from protocol.keys import Keys
         from protocol.session import wait_for_liveliness
 
         cases = ROOT / "cases"
@@ -215,13 +217,15 @@ class Loops:
 
     def control_loop(self):
         """A fresh ControlLoop on the agreed contract."""
-        from controller_node.loop import ControlLoop
+        from controller_node.core.loop import ControlLoop
+        from controller_node.core.mpc.target import TargetCalculator
 
         case, c = self.case, self.neg.contract
-        return ControlLoop(self.mpc, self.model, case.reference, case.ref_index, c.u_lo, c.u_hi, case.ts)
+        return ControlLoop(self.mpc, self.model, case.reference, TargetCalculator(self.model, self.mpc.C, case.references),
+                           c.u_lo, c.u_hi, case.ts)
 
     def run(self, loops: int, steps: int) -> list:
-        from controller_node.loop import drive
+        from controller_node.core.loop import drive
 
         reports = []
         for _ in range(loops):

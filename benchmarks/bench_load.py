@@ -54,7 +54,7 @@ def session_spec(i: int) -> dict:
 
 
 def channel(case, spec):
-    from controller_node.plant import Plant
+    from controller_node.core.model import Plant
 
     P = case.plant
     return (Plant.from_matrices(P.A * spec["a_scale"], P.B, P.C, P.D),
@@ -65,8 +65,8 @@ def channel(case, spec):
 
 class _Controller:
     def __init__(self, session, spec, case):
-        from controller_node.remote import ZenohActuatorPort
-        from protocol import Keys
+        from controller_node.node.remote import ZenohActuatorPort
+        from protocol.keys import Keys
 
         self.spec, self.case = spec, case
         self.plant, self.ts = channel(case, spec)
@@ -84,7 +84,7 @@ class _Controller:
             out["answers"].append([du.tolist(), ans.W_x.tolist(), ans.W_u.tolist()])
 
     def negotiate(self, out, n):
-        from controller_node.negotiation import negotiate
+        from controller_node.core.negotiation import negotiate
 
         c = self.case
         self.port.round_trips.clear()
@@ -116,8 +116,8 @@ def worker_main(argv) -> int:
     args = ap.parse_args(argv)
     import zenoh
 
-    from controller_node.plant import load_case
-    from protocol import Keys
+    from controller_node.design.case import load_case
+    from protocol.keys import Keys
     from protocol.session import make_config, wait_for_liveliness
 
     case = load_case(CASE)
@@ -162,7 +162,7 @@ class Load:
     """The worker processes and their sessions; :meth:`run` starts one phase in all of them."""
 
     def __init__(self, port: int, sessions: int, processes: int, actuator_pid: int):
-        from casestudy.demo import _env
+        from casestudy.processes import node_env
 
         self.actuator_pid = actuator_pid
         self.specs = [session_spec(i) for i in range(sessions)]
@@ -170,7 +170,7 @@ class Load:
         self.chunks = [self.specs[i:i + per] for i in range(0, sessions, per)]
         self.workers = [subprocess.Popen(
             [sys.executable, __file__, "--worker", "--port", str(port), "--specs", json.dumps(chunk)],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=_env()) for chunk in self.chunks]
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=node_env()) for chunk in self.chunks]
         for w in self.workers:
             line = w.stdout.readline()
             if not line or not json.loads(line)["ready"]:
@@ -213,7 +213,7 @@ class Load:
 
 def check(case, act, specs, phases) -> int:
     """Every reply against the in-process reference; returns how many were checked."""
-    from actuator_node.error_sets import error_gains, error_sets
+    from actuator_node.core.error_sets import error_gains, error_sets
 
     gains, n = {}, 0
     for ph in phases:
@@ -244,9 +244,9 @@ def main(argv=None) -> int:
     ap.add_argument("--rounds", type=int, default=2, help="baseline/load alternations, pooled (default 2)")
     args = ap.parse_args(argv)
 
-    from actuator_node.model import load_actuator
-    from casestudy.demo import free_port, start_actuator, stop
-    from controller_node.plant import load_case
+    from actuator_node.files import load_actuator
+    from casestudy.processes import free_port, start_actuator, stop
+    from controller_node.design.case import load_case
 
     case, act = load_case(CASE), load_actuator(ACTUATOR)
     S = args.sessions

@@ -32,12 +32,16 @@ from threadpoolctl import threadpool_info, threadpool_limits
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from actuator_node.error_sets import error_sets  # noqa: E402
-from actuator_node.model import load_actuator  # noqa: E402
-from controller_node.constraints import Limits, constraint_set  # noqa: E402
-from controller_node.invariance import RCIBudget, build_constraints, maximal_rci  # noqa: E402
-from controller_node.mpc import DEFAULT_PRUNE_BUDGET_S, MPC, SOLVERS  # noqa: E402
-from controller_node.plant import Plant, load_case  # noqa: E402
+from actuator_node.core.error_sets import error_sets  # noqa: E402
+from actuator_node.files import load_actuator  # noqa: E402
+from controller_node.core.constraints import Limits, build_constraints, constraint_set  # noqa: E402
+from controller_node.core.model import Plant
+from controller_node.core.mpc.mpc import MPC
+from controller_node.core.mpc.prune import DEFAULT_PRUNE_BUDGET_S
+from controller_node.core.rci.exact import maximal_rci
+from controller_node.core.rci.result import RCIBudget  # noqa: E402
+from controller_node.core.solvers import QPSolver  # noqa: E402
+from controller_node.design.case import load_case  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 TARGET_US = 15.0
@@ -99,7 +103,7 @@ def bench_steps(steps: int) -> None:
     rng = np.random.default_rng(0)
     V = C.vertices()
     X = [rng.dirichlet(np.ones(len(V)) * 0.5) @ V for _ in range(steps)]
-    configs = [(s, p) for s in SOLVERS for p in (True, False)]
+    configs = [(s, p) for s in QPSolver for p in (True, False)]
     mpcs = {k: MPC(cs, C, Q, R, N, prune=k[1], solver=k[0]) for k in configs}
     ts = {k: [] for k in configs}
     du0 = {k: np.empty((steps, model.m)) for k in configs}
@@ -118,13 +122,13 @@ def bench_steps(steps: int) -> None:
     print(f"  {'solver':<15} {'rows':>5} {'median':>9} {'p99':>9} {'median/target':>14}")
     for (s, p) in configs:
         med, p99 = statistics.median(ts[s, p]) * 1e6, float(np.percentile(ts[s, p], 99)) * 1e6
-        label = f"{s}{' (default)' if s == SOLVERS[0] else ''}"
+        label = f"{s}{' (default)' if s == QPSolver[0] else ''}"
         print(f"  {label:<15} {mpcs[s, p].rows:5d} {med:7.1f}us {p99:7.1f}us {med / TARGET_US:13.2f}x"
               f"   {'pruned' if p else 'unpruned'}")
     for p in (True, False):
         d = np.max(np.abs(du0["daqp", p] - du0["piqp", p]))
         print(f"  max |Delta u_0 daqp - piqp| over the {steps} states ({'pruned' if p else 'unpruned'}): {d:.1e}")
-    d = max(np.max(np.abs(du0[s, True] - du0[s, False])) for s in SOLVERS)
+    d = max(np.max(np.abs(du0[s, True] - du0[s, False])) for s in QPSolver)
     print(f"  max |Delta u_0 pruned - unpruned| (same solver): {d:.1e}")
 
 

@@ -39,11 +39,11 @@ def _pin():
 
 def _case_job(case_path: str, act_path: str, index: int, q):
     _pin()
-    from actuator_node.model import load_actuator
-    from actuator_node.port import LocalActuatorPort
-    from controller_node.case import load_case
-    from controller_node.design import build_controller, negotiate_design
-    from controller_node.negotiation import NegotiationError
+    from actuator_node.core.port import LocalActuatorPort
+    from actuator_node.files import load_actuator
+    from controller_node.core.negotiation import NegotiationError
+    from controller_node.design.build import build_controller, negotiate_design
+    from controller_node.design.case import load_case
 
     case = load_case(case_path)
     port = LocalActuatorPort(load_actuator(act_path))
@@ -91,14 +91,14 @@ def random_cascade(n_p: int, m: int, unstable: bool, seed: int):
 
 def _random_job(n_p: int, m: int, unstable: bool, seed: int, q):
     _pin()
-    from actuator_node.model import ActuatorModel
-    from actuator_node.port import LocalActuatorPort
-    from controller_node.constraints import Limits
-    from controller_node.design import make_mpc
-    from controller_node.invariance import RCIBudget, RCIError
-    from controller_node.negotiation import NegotiationError, negotiate
-    from controller_node.plant import Plant
-    from controller_node.rci import RCIPlanner
+    from actuator_node.core.model import ActuatorModel
+    from actuator_node.core.port import LocalActuatorPort
+    from controller_node.core.constraints import Limits
+    from controller_node.core.model import Plant
+    from controller_node.core.negotiation import NegotiationError, negotiate
+    from controller_node.core.rci.planner import RCIPlanner
+    from controller_node.core.rci.result import RCIBudget, RCIError
+    from controller_node.design.build import make_mpc
 
     r = random_cascade(n_p, m, unstable, seed)
     act = ActuatorModel.from_matrices(r["Aa"], r["Ba"], r["Ca"], None, -r["u"] * 2, r["u"] * 2)
@@ -159,7 +159,7 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="fewer random systems")
     args = ap.parse_args(argv)
     _pin()
-    from controller_node.case import load_case
+    from controller_node.design.case import load_case
 
     print(f"Negotiation + C + MPC setup per contract (targets: <= {TIME_TARGET_S:g} s, <= {MEM_TARGET_MB:g} MB "
           "peak RSS of the child; BLAS 1 thread)")

@@ -40,16 +40,18 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 sys.path.insert(0, str(ROOT / "tests"))   # the tests' random systems
 
-from actuator_node.error_sets import error_sets  # noqa: E402
-from actuator_node.model import load_actuator  # noqa: E402
 from baseline import certify_rci_old, maximal_rci_lp, maximal_rci_old  # noqa: E402
-from timing import median_time  # noqa: E402
-from controller_node.invariance import (  # noqa: E402
-    RCIBudget, RCIError, build_constraints, certify_rci, max_equilibrium, maximal_rci,
-)
-from controller_node.plant import load_case  # noqa: E402
-from controller_node.polytope import Polytope  # noqa: E402
 from helpers import random_cascade  # noqa: E402  (tests/helpers.py: the systems of tests/test_invariance.py)
+from timing import median_time  # noqa: E402
+
+from actuator_node.core.error_sets import error_sets  # noqa: E402
+from actuator_node.files import load_actuator  # noqa: E402
+from controller_node.core.constraints import build_constraints
+from controller_node.core.rci.certificate import certify_rci
+from controller_node.core.rci.exact import maximal_rci
+from controller_node.core.rci.result import RCIBudget, RCIError
+from controller_node.core.sets.polytope import Polytope  # noqa: E402
+from controller_node.design.case import load_case  # noqa: E402
 
 #: random systems (n, m, unstable, seed); n = n_p + m
 SYSTEMS = [(3, 1, False, 0), (3, 1, True, 0), (3, 2, True, 3), (4, 1, False, 2), (4, 1, True, 1),
@@ -106,7 +108,7 @@ def bench_vehicle(repeat: int) -> list:
         A_o, b_o, _ = maximal_rci_old(cs)
         C_o = Polytope(A_o, b_o)
         same = (A_o.shape[0] == res.C.n_rows
-                and abs(max_equilibrium(C_o, e_dir) - max_equilibrium(res.C, e_dir)) <= 1e-9
+                and abs(C_o.max_along(e_dir) - res.C.max_along(e_dir)) <= 1e-9
                 and res.C <= Polytope(C_o.A, C_o.b + 1e-9) and C_o <= Polytope(res.C.A, res.C.b + 1e-9))
         print(f"  {np.rad2deg(du[0]):6.2f}deg {res.C.n_rows:6d} {ours * 1e3:7.2f}ms {res.lps:4d} "
               f"{old * 1e3:8.2f}ms {lp * 1e3:9.1f}ms {old / ours:8.1f}x  {'yes' if same else 'NO'}")
@@ -118,9 +120,9 @@ def bench_vehicle(repeat: int) -> list:
 
 def old_certificate_bytes(cs, C: Polytope) -> float:
     """Size of the old certificate's (vertices, positive rows, negative rows) float64 array."""
-    from controller_node.invariance import _lift
+    from controller_node.core.rci.steps import lift
 
-    A_l, _ = _lift(cs, C, cs.W_x)
+    A_l, _ = lift(cs, C, cs.W_x)
     a = A_l[:, cs.model.n]
     return 8.0 * C.vertices().shape[0] * np.sum(a > 1e-14) * np.sum(a < -1e-14)
 

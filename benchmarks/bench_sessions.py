@@ -30,8 +30,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from casestudy.attack import KINDS, measure, rss_mb  # noqa: E402
-from casestudy.demo import _env, free_port, start_actuator, stop  # noqa: E402
-from protocol import Keys  # noqa: E402
+from casestudy.processes import free_port, node_env, start_actuator, stop  # noqa: E402
+from protocol.keys import Keys  # noqa: E402
 from protocol.session import make_config, open_session, wait_for_liveliness  # noqa: E402
 
 CASE = ROOT / "cases" / "vehicle_steering.toml"
@@ -58,7 +58,7 @@ def main(argv=None) -> int:
             rss0 = rss_mb(act.pid)
             fl = subprocess.Popen([sys.executable, "-m", "casestudy.attack", "flood", "--connect",
                                    f"tcp/127.0.0.1:{port}", "--kind", kind, "--threads", str(args.threads),
-                                   "--seconds", str(seconds)], stdout=subprocess.PIPE, text=True, env=_env(),
+                                   "--seconds", str(seconds)], stdout=subprocess.PIPE, text=True, env=node_env(),
                                   cwd=str(ROOT))
             fl.stdout.readline()
             time.sleep(0.5)

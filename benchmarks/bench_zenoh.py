@@ -20,13 +20,17 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from casestudy.demo import free_port, start_actuator, stop  # noqa: E402
-from controller_node.loop import ControlLoop, drive  # noqa: E402
-from controller_node.mpc import MPC  # noqa: E402
-from controller_node.negotiation import negotiate  # noqa: E402
-from controller_node.plant import load_case  # noqa: E402
-from controller_node.remote import ZenohActuatorPort, ZenohBench  # noqa: E402
-from protocol import ErrorSetRequest, Keys, encode  # noqa: E402
+from casestudy.processes import free_port, start_actuator, stop  # noqa: E402
+from controller_node.core.loop import ControlLoop, drive  # noqa: E402
+from controller_node.core.mpc.mpc import MPC  # noqa: E402
+from controller_node.core.mpc.target import TargetCalculator
+from controller_node.core.negotiation import negotiate  # noqa: E402
+from controller_node.design.case import load_case  # noqa: E402
+from controller_node.node.bench import ZenohBench
+from controller_node.node.remote import ZenohActuatorPort  # noqa: E402
+from protocol.codec import encode
+from protocol.keys import Keys
+from protocol.messages import ErrorSetRequest  # noqa: E402
 from protocol.session import make_config, open_session, wait_for_liveliness  # noqa: E402
 
 
@@ -94,7 +98,8 @@ def main(n: int = 2000) -> int:
         bench.bind(p.controller_id, p.session_key)
         lat = []
         for r in range(10):
-            loop = ControlLoop(mpc, model, case.reference, case.ref_index, neg.contract.u_lo, neg.contract.u_hi,
+            target = TargetCalculator(model, mpc.C, case.references)
+            loop = ControlLoop(mpc, model, case.reference, target, neg.contract.u_lo, neg.contract.u_hi,
                                case.ts)
             loop_id = f"bench-{r}"
             drive(loop, bench, loop_id, 34)

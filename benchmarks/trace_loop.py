@@ -141,7 +141,7 @@ def main(argv=None) -> int:
     if args.loops < 1 or args.steps < 2 or args.floor < 0:
         ap.error("--loops must be >= 1, --steps >= 2 and --floor >= 0")
     if args.loop_cpu is not None:
-        from controller_node.loop_core import checked_loop_cpu
+        from controller_node.node.loop_core import checked_loop_cpu
         from protocol.cli import BUSY_POLL
 
         try:

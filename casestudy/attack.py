@@ -25,7 +25,10 @@ import uuid
 
 import numpy as np
 
-from protocol import ErrorSetRequest, Keys, decode, encode
+from protocol.cli import actuator_id
+from protocol.codec import decode, encode
+from protocol.keys import Keys
+from protocol.messages import ErrorSetRequest
 
 __all__ = ["measure", "flood", "rss_mb"]
 
@@ -33,8 +36,9 @@ KINDS = ("refusals", "distinct", "same", "ping")
 
 
 def _vehicle_channel():
-    from controller_node.case import load_case
     from pathlib import Path
+
+    from controller_node.design.case import load_case
 
     c = load_case(Path(__file__).resolve().parent.parent / "cases" / "vehicle_steering.toml")
     return c.plant.A.tolist(), c.plant.B.tolist(), float(c.ts)
@@ -129,7 +133,7 @@ def main(argv=None) -> int:
     f.add_argument("--seconds", type=float, default=10.0)
     args = ap.parse_args(argv)
     pin_blas_threads()
-    keys = Keys(args.prefix, args.id)
+    keys = Keys(args.prefix, actuator_id(args))
     s = open_session(make_config(None, ["tcp/127.0.0.1:0"], [args.connect]))
     try:
         if not wait_for_liveliness(s, keys.liveliness, 10):

@@ -16,7 +16,7 @@ import sys
 import time
 from pathlib import Path
 
-from casestudy.demo import ROOT, _env, free_port, start_actuator, stop
+from casestudy.processes import ROOT, free_port, node_env, start_actuator, stop
 
 CASE = ROOT / "cases" / "vehicle_steering.toml"
 SUPPLIERS = (("steering", ROOT / "cases" / "steering_actuator.toml"),
@@ -44,7 +44,7 @@ def main(argv=None) -> int:
                "--contract-deg", "2", "--require-setpoint", "0.2", *args.select_args]
         for p in ports:
             cmd += ["--connect", f"tcp/127.0.0.1:{p}"]
-        ctl = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=120)
+        ctl = subprocess.run(cmd, env=node_env(), capture_output=True, text=True, timeout=120)
     finally:
         status = [stop(p) for p in procs]
     sys.stdout.write(ctl.stdout)

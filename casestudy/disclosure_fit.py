@@ -5,7 +5,7 @@ order, unit dc gain, C_a = [1, 0]). A receiver of error-set replies (T_s, Delta 
 who knows the plant channel (A_p, B_p) (its own) can then fit the two free parameters:
 
 * :func:`fit_second_order`: least squares on the relative mismatch between the replies and
-  :func:`actuator_node.error_sets.error_gains` of a candidate (omega_n, zeta), multi-started from a
+  :func:`actuator_node.core.error_sets.error_gains` of a candidate (omega_n, zeta), multi-started from a
   coarse grid (omega_n 0.5 .. 50 rad/s, zeta 0.1 .. 2, both logarithmic), so that no initial guess
   is needed. With exact replies one reply of the demo contract gives both to about 1e-15.
 * :func:`consistent_set`: the set-valued answer under outward rounding. A candidate is consistent
@@ -22,7 +22,7 @@ who knows the plant channel (A_p, B_p) (its own) can then fit the two free param
   has several parts, and the truth may lie in another one). Its relative width in each parameter
   is "how precisely one can still fit".
 * :func:`replies_for`: what the actuator sends for a list of (T_s, Delta u) requests under a
-  :class:`~actuator_node.disclosure.Disclosure` (off-menu requests are refused).
+  :class:`~actuator_node.core.disclosure.Disclosure` (off-menu requests are refused).
 
 ``benchmarks/bench_disclosure.py`` prints the figures per disclosure setting; ``tests/test_disclosure.py``
 checks them.
@@ -36,10 +36,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import least_squares, linprog
 
-from actuator_node.disclosure import Disclosure, round_down
-from actuator_node.error_sets import error_gains
-from actuator_node.model import ActuatorModel
-from protocol.config import ConfigError
+from actuator_node.core.disclosure import Disclosure, round_down
+from actuator_node.core.error_sets import error_gains
+from actuator_node.core.errors import ModelError, RequestError
+from actuator_node.core.model import ActuatorModel
 
 __all__ = ["FitResult", "ConsistentSet", "second_order", "replies_for", "predict", "fit_second_order",
            "consistent_set", "is_consistent", "slabs"]
@@ -91,14 +91,14 @@ def predict(act: ActuatorModel, A_p, B_p, requests) -> list[np.ndarray]:
 def replies_for(act: ActuatorModel, A_p, B_p, requests, disclosure: Disclosure = Disclosure()) -> list[Reply]:
     """What the actuator sends for each (ts, du) request: W = disclosure.bounds(list(H du)).
 
-    Raises ConfigError for a request off the menu (the service refuses it with BAD_VALUE)."""
+    Raises RequestError for a request off the menu (the service refuses it with BAD_VALUE)."""
     A_p, B_p = np.asarray(A_p, float), np.asarray(B_p, float)
     n_p = A_p.shape[0]
     out = []
     for ts, du in requests:
         du = [float(v) for v in du]
         if not disclosure.match(float(ts), du):
-            raise ConfigError(f"(ts, du_max) = ({ts!r}, {du!r}): not on the menu")
+            raise RequestError(f"(ts, du_max) = ({ts!r}, {du!r}): not on the menu")
         (W,) = predict(act, A_p, B_p, [(ts, du)])
         out.append((float(ts), du, disclosure.bounds([float(v) for v in W[:n_p]]),
                     disclosure.bounds([float(v) for v in W[n_p:]])))
@@ -127,7 +127,7 @@ class _Model:
         try:
             act = second_order(math.exp(p[0]), math.exp(p[1]))
             return np.concatenate(predict(act, self.A_p, self.B_p, self.requests))
-        except (ConfigError, np.linalg.LinAlgError, OverflowError):
+        except (RequestError, ModelError, np.linalg.LinAlgError, OverflowError):
             return None
 
     def rounded(self, W: np.ndarray, disclosure: Disclosure) -> list[float]:

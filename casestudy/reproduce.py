@@ -17,114 +17,106 @@ from pathlib import Path
 
 import numpy as np
 
-from actuator_node.bench import Bench, TruthMonitor, load_bench_case
-from actuator_node.model import ActuatorModel, load_actuator
-from actuator_node.port import LocalActuatorPort
-from controller_node.case import CaseConfig, load_case
-from controller_node.design import DESIGNS, build_controller, negotiate_design
-from controller_node.loop import Observation, drive
-from controller_node.negotiation import NegotiationError
-from controller_node.report import print_table, run_record, write_figures, write_summary
+from actuator_node.core.model import ActuatorModel
+from actuator_node.core.port import LocalActuatorPort
+from actuator_node.files import load_actuator
+from actuator_node.sim.bench import BenchPort, load_bench_case
+from controller_node.cli.figures import write_figures, write_switching_figures
+from controller_node.cli.report import print_table, write_summary
+from controller_node.core.loop import Trace, drive
+from controller_node.core.negotiation import NegotiationError
+from controller_node.design.build import build_controller, negotiate_design
+from controller_node.design.case import CaseConfig, load_case
+from controller_node.design.kinds import DesignKind
+from controller_node.design.records import RunRecord, Truth, run_record
+from controller_node.design.switching import run_switching
+from protocol.cli import ExitCode
 from protocol.config import ConfigError
+
+from .cases import DEFAULT_ACTUATOR, DEFAULT_CASE, local_parts, resolve_case
 
 log = logging.getLogger("reproduce")
 
-ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_CASE = ROOT / "cases" / "vehicle_steering.toml"
-DEFAULT_ACTUATOR = ROOT / "cases" / "steering_actuator.toml"
 
 
-class LocalBench:
-    """The bench in the same process, as a :class:`controller_node.loop.PlantPort`; it also keeps
-    the truth (fine-grid plant input and outputs) for the figures."""
+class LocalBench(BenchPort):
+    """The bench in the same process (:class:`actuator_node.sim.bench.BenchPort`) for a case, with
+    its truth as the controller's records take it (the verdict, and the fine-grid plant input and
+    outputs for the figures)."""
 
     def __init__(self, case: CaseConfig, actuator: ActuatorModel, substeps: int):
-        self.bc = load_bench_case(case.path)
-        self.actuator, self.substeps = actuator, substeps
+        super().__init__(load_bench_case(case.path), actuator, substeps)
+        self.bc = self.case
 
-    def reset(self, loop_id: str) -> Observation:
-        self.bench = Bench(self.bc.plant, self.actuator, self.bc.ts, substeps=self.substeps)
-        self.monitor = TruthMonitor(self.bc.check)
-        self.out: list[dict] = []
-        return Observation(0, self.bench.x_p, self.bench.u_prev.copy())
-
-    def apply(self, loop_id: str, k: int, u) -> Observation:
-        out = self.bench.apply(u)
-        self.monitor.update(out)
-        self.out.append(out)
-        return Observation(self.bench.k, self.bench.x_p, self.bench.u_prev.copy())
-
-    def truth(self) -> dict:
+    def truth(self) -> Truth:
+        """The monitor's verdict on the true cascade of the last loop."""
         m = self.monitor
-        return {"violations": m.violations, "max_constraint_ratio": float(m.max_ratio.max()),
-                "intersample_max_ratio": float(m.inter_ratio.max()), "names": list(self.bc.names),
-                "max_ratio_by_quantity": m.max_ratio.tolist(), "intersample_ratio_by_quantity": m.inter_ratio.tolist()}
+        return Truth(m.violations, float(m.max_ratio.max()), float(m.inter_ratio.max()), tuple(m.max_ratio.tolist()),
+                     tuple(m.inter_ratio.tolist()), tuple(self.bc.names))
 
-    def truth_trace(self, t: np.ndarray) -> dict:
+    def truth_trace(self, trace: Trace) -> Trace:
+        """The trace with the true plant input and outputs on the fine grid (``from_truth``)."""
         sub, ts = self.substeps, self.bc.ts
         y0, u0 = self.out[0]["y_p"], self.out[0]["u_p"]
-        return {
-            "view": "truth",
-            "y_p": np.array([o["y_p"] for o in self.out]),
-            "t_fine": np.concatenate([[0.0], (t[:, None] + ts * np.arange(1, sub + 1)[None, :] / sub).ravel()]),
-            "y_p_fine": np.vstack([y0[None, :]] + [o["y_p_fine"] for o in self.out]),
-            "u_p_fine": np.vstack([u0[None, :]] + [o["u_p_fine"] for o in self.out]),
-        }
+        return trace.with_truth(
+            t_fine=np.concatenate([[0.0], (trace.t[:, None] + ts * np.arange(1, sub + 1)[None, :] / sub).ravel()]),
+            u_p_fine=np.vstack([u0[None, :]] + [o["u_p_fine"] for o in self.out]),
+            y_p_fine=np.vstack([y0[None, :]] + [o["y_p_fine"] for o in self.out]),
+            y_p=np.array([o["y_p"] for o in self.out]))
 
 
-def loop_name(case: CaseConfig, design: str, du_max: np.ndarray) -> str:
-    if case.contracts_unit == "deg":
-        return f"{design}-{np.rad2deg(du_max[0]):.2f}deg"
-    return f"{design}-" + "-".join(f"{v:.4g}" for v in du_max)
+def loop_name(case: CaseConfig, design: DesignKind, du_max: np.ndarray) -> str:
+    return f"{design}-{case.step_unit.tag(du_max)}"
 
 
-def run_design(case: CaseConfig, actuator: ActuatorModel, du_max: np.ndarray, design: str, substeps: int = 30,
-               port=None) -> dict:
-    """Negotiate, build C and the MPC, and simulate one design; returns a run record."""
+def run_design(case: CaseConfig, actuator: ActuatorModel, du_max: np.ndarray, design: DesignKind, substeps: int = 30,
+               port=None) -> RunRecord:
+    """Negotiate, build C and the MPC, and simulate one design; returns its record."""
     port = LocalActuatorPort(actuator) if port is None else port   # a composite case brings its own
     model, neg = negotiate_design(case, port, du_max, design)
     d = build_controller(case, model, neg, design)
     bench = LocalBench(case, actuator, substeps)
-    trace = drive(d.loop, bench, loop_name(case, design, du_max), case.steps)
-    trace.update(bench.truth_trace(trace["t"]))
+    trace = bench.truth_trace(drive(d.loop, bench, loop_name(case, design, du_max), case.steps))
     return run_record(design, neg, d.mpc, d.loop, trace, bench.truth(), case, d.mpc_setup_seconds)
 
 
-def reproduce(out: Path, case_path: Path = DEFAULT_CASE, actuator_path: Path | None = DEFAULT_ACTUATOR,
-              substeps: int = 30, designs=("robust", "nominal", "robust-intersample", "switching")) -> dict:
-    case = load_case(case_path)
-    if actuator_path is None:       # a composite case: the suppliers' files (casestudy.composition)
-        from casestudy.composition import local_parts
+#: every design make reproduce runs (the switching design where the case has one)
+ALL_DESIGNS = tuple(DesignKind)
 
+
+def reproduce(out: Path, case_path: Path = DEFAULT_CASE, actuator_path: Path | None = DEFAULT_ACTUATOR,
+              substeps: int = 30, designs=ALL_DESIGNS) -> dict:
+    """The designs of a case against the true cascade in one process; writes the figures and
+    summary.json to ``out`` and returns the summary."""
+    designs = tuple(DesignKind(d) for d in designs)
+    case = load_case(case_path)
+    if actuator_path is None:       # a composite case: the suppliers' files (casestudy.cases)
         actuator, make_port = local_parts(case_path)
     else:
         actuator, make_port = load_actuator(actuator_path), None
     out.mkdir(parents=True, exist_ok=True)
-    plan = ([("robust", du) for du in case.du_max_list] if "robust" in designs else []) + \
-           ([("nominal", case.nominal_du_max)] if "nominal" in designs and case.nominal_du_max is not None else []) + \
-           ([("robust-intersample", du) for du in case.du_max_list] if "robust-intersample" in designs else [])
-    runs: list[dict] = []
+    K = DesignKind
+    plan = ([(K.ROBUST, du) for du in case.du_max_list] if K.ROBUST in designs else []) + \
+           ([(K.NOMINAL, case.nominal_du_max)] if K.NOMINAL in designs and case.nominal_du_max is not None else []) + \
+           ([(K.ROBUST_INTERSAMPLE, du) for du in case.du_max_list] if K.ROBUST_INTERSAMPLE in designs else [])
+    runs: list[RunRecord] = []
     for design, du in plan:
         log.info("%s design, Delta u_max = %s", design, _du_text(case, du))
         runs.append(run_design(case, actuator, du, design, substeps, None if make_port is None else make_port()))
         write_summary(out / "summary.json", case.name, "in-process", runs, complete=False)
-    if "switching" in designs and case.switching is not None and make_port is None:
+    if K.SWITCHING in designs and case.switching is not None and make_port is None:
         runs.append(run_switching_design(case, actuator, substeps))
         write_summary(out / "summary.json", case.name, "in-process", runs, complete=False)
-    elif "switching" in designs and designs == ("switching",):
+    elif K.SWITCHING in designs and designs == (K.SWITCHING,):
         raise ConfigError(f"--designs switching: {case.path} has no [switching] table (docs/cases.md)")
     write_figures(out, runs, case)
-    from controller_node.switch_figure import write_switching_figures
-
     write_switching_figures(out, runs, case)
     return write_summary(out / "summary.json", case.name, "in-process", runs)
 
 
-def run_switching_design(case: CaseConfig, actuator: ActuatorModel, substeps: int = 30) -> dict:
-    """The case's switching design ([switching], issue 9) against the true cascade, with its two
-    fixed contracts on the same reference (controller_node.switch_loop.run_switching)."""
-    from controller_node.switch_loop import run_switching
-
+def run_switching_design(case: CaseConfig, actuator: ActuatorModel, substeps: int = 30) -> RunRecord:
+    """The case's switching design ([switching]) against the true cascade, with its two fixed
+    contracts on the same reference (:func:`controller_node.design.switching.run_switching`)."""
     sw = case.switching
     log.info("switching design, Delta u_max = %s <-> %s", _du_text(case, sw.du_fast), _du_text(case, sw.du_slow))
     bench = LocalBench(case, actuator, substeps)
@@ -133,8 +125,8 @@ def run_switching_design(case: CaseConfig, actuator: ActuatorModel, substeps: in
 
 
 def _du_text(case: CaseConfig, du) -> str:
-    if case.contracts_unit == "deg":
-        return f"{np.rad2deg(du[0]):.2f} deg"
+    if case.step_unit.degrees:
+        return case.step_unit.text(du, fmt_deg=".2f")
     units = case.plant.input_units
     return ", ".join(f"{v:g}{(' ' + units[j]) if units and units[j] else ''}" for j, v in enumerate(du))
 
@@ -159,44 +151,20 @@ def main(argv=None) -> int:
         if args.substeps < 1:
             raise ConfigError(f"--substeps: must be >= 1, got {args.substeps}")
         case_path, act_path = resolve_case(args.case, args.actuator)
-        designs = tuple(d.strip() for d in args.designs.split(",") if d.strip())
-        if not designs or any(d not in DESIGNS + ("switching",) for d in designs):
-            raise ConfigError(f"--designs: expected any of {', '.join(DESIGNS + ('switching',))}, got {args.designs!r}")
+        try:
+            designs = tuple(DesignKind.parse_list(args.designs))
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
         doc = reproduce(args.out, case_path, act_path, args.substeps, designs)
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return ExitCode.BAD_INPUT
     except NegotiationError as exc:   # no contract: what finished is in summary.json already
         print(f"error: negotiation failed: {exc}", file=sys.stderr)
-        return 4
+        return ExitCode.NEGOTIATION
     print_table(doc)
     print(f"wrote {args.out}/summary.json and the figures")
-    return 0
-
-
-def resolve_case(case: Path | str, actuator: Path | str | None) -> tuple[Path, Path]:
-    """A case file and its supplier file: ``maglev`` means cases/maglev.toml and
-    cases/maglev_actuator.toml; the vehicle case's supplier file is cases/steering_actuator.toml."""
-    p = Path(case)
-    if not p.suffix and not p.exists():
-        p = ROOT / "cases" / f"{case}.toml"
-        if not p.exists():
-            names = sorted(q.stem for q in (ROOT / "cases").glob("*.toml") if not q.stem.endswith("_actuator")
-                           and q.stem != "steering_actuator")
-            raise ConfigError(f"no shipped case {str(case)!r}; shipped: {', '.join(names)}")
-    if actuator is not None:
-        return p, Path(actuator)
-    for cand in (p.with_name(f"{p.stem}_actuator.toml"), ROOT / "cases" / f"{p.stem}_actuator.toml"):
-        if cand.exists():
-            return p, cand
-    if p.resolve() == DEFAULT_CASE.resolve():
-        return p, DEFAULT_ACTUATOR
-    from casestudy.composition import composition_of, supplier_files
-
-    if composition_of(p) is not None:   # several suppliers: their files (checked here), no single one
-        supplier_files(p)
-        return p, None
-    raise ConfigError(f"{p}: no supplier file {p.stem}_actuator.toml beside it; give --actuator")
+    return ExitCode.OK
 
 
 if __name__ == "__main__":

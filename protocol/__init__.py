@@ -1,69 +1,16 @@
 """The contract between actuator_node and controller_node: nothing else is shared.
 
-- :mod:`protocol.messages`: one pydantic model per message, versioned.
-- :mod:`protocol.codec`: msgpack encode/decode, size limits, error replies.
-- :mod:`protocol.keys`: the Zenoh key expressions.
+Import what you need from the submodule that defines it; this package imports nothing, so that
+reading a case file loads neither pydantic nor msgpack nor Zenoh:
 
-Importable without Zenoh. See ``docs/protocol.md``.
+- the wire: :mod:`protocol.messages` (one pydantic model per message, versioned),
+  :mod:`protocol.codec` (msgpack encode/decode, size limits, error replies),
+  :mod:`protocol.keys` (the Zenoh key expressions), :mod:`protocol.auth` (session tags),
+  :mod:`protocol.session` (Zenoh sessions; the only module that imports Zenoh);
+- the files: :mod:`protocol.config` (TOML values, checked), :mod:`protocol.casefile` (the case
+  file both nodes read), :mod:`protocol.composition` (several suppliers of one plant),
+  :mod:`protocol.contract_store` (the agreed contract on disk);
+- shared by both command lines: :mod:`protocol.cli`, :mod:`protocol.constants`.
+
+See ``docs/protocol.md``.
 """
-
-from .codec import (
-    MAX_PAYLOAD_BYTES,
-    ProtocolError,
-    content_hash,
-    decode,
-    encode,
-    error_reply_from,
-)
-from .keys import DEFAULT_ACTUATOR_ID, DEFAULT_PREFIX, Keys, check_id, check_prefix
-from .messages import (
-    MESSAGE_TYPES,
-    PROTOCOL_VERSION,
-    ActuatorDeclaration,
-    BenchReport,
-    Command,
-    ContractAck,
-    ContractAcceptance,
-    ErrorCode,
-    ErrorReply,
-    ErrorSetReply,
-    ErrorSetRequest,
-    LoopStart,
-    Message,
-    PlantState,
-    ProtocolMessage,
-    SwitchBoundsReply,
-    SwitchBoundsRequest,
-)
-from . import composition as _composition  # noqa: E402,F401  (registers CompositeAcceptance in MESSAGE_TYPES)
-
-__all__ = [
-    "MAX_PAYLOAD_BYTES",
-    "MESSAGE_TYPES",
-    "PROTOCOL_VERSION",
-    "DEFAULT_ACTUATOR_ID",
-    "DEFAULT_PREFIX",
-    "ActuatorDeclaration",
-    "BenchReport",
-    "LoopStart",
-    "Command",
-    "ContractAck",
-    "ContractAcceptance",
-    "ErrorCode",
-    "ErrorReply",
-    "ErrorSetReply",
-    "ErrorSetRequest",
-    "Keys",
-    "Message",
-    "PlantState",
-    "ProtocolError",
-    "ProtocolMessage",
-    "SwitchBoundsReply",
-    "SwitchBoundsRequest",
-    "check_id",
-    "check_prefix",
-    "content_hash",
-    "decode",
-    "encode",
-    "error_reply_from",
-]

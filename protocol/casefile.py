@@ -12,6 +12,7 @@ converted to radians once, here.
 
 from __future__ import annotations
 
+import difflib
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,9 +20,19 @@ from typing import Any
 
 import numpy as np
 
-from .config import ConfigError, load_toml, matrix, number, positive, state_space, vector
+from .composition import parse_composition
+from .config import (
+    ConfigError,
+    load_toml,
+    matrix,
+    number,
+    positive,
+    state_space,
+    vector,
+)
 
-__all__ = ["CaseFile", "read_case_file", "parse_case", "bounds_vector", "TOP_LEVEL_KEYS"]
+__all__ = ["CaseFile", "read_case_file", "parse_case", "bounds_vector", "check_keys", "plant_names", "plant_units",
+           "TOP_LEVEL_KEYS", "PLANT_KEYS"]
 
 NAME_PATTERN = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 
@@ -43,7 +54,7 @@ ANGLE_UNITS = ("rad", "radian", "radians")
 TARGET_SETS = ("in_C", "holdable")
 
 
-def _check_keys(t: dict, known, where: str) -> None:
+def check_keys(t: dict, known, where: str) -> None:
     extra = sorted(set(t) - set(known))
     if extra:
         near = _closest(extra[0], known)
@@ -52,8 +63,6 @@ def _check_keys(t: dict, known, where: str) -> None:
 
 
 def _closest(word: str, candidates) -> str | None:
-    import difflib
-
     m = difflib.get_close_matches(word, list(candidates), n=1, cutoff=0.6)
     return m[0] if m else None
 
@@ -72,7 +81,7 @@ def bounds_vector(value: Any, field: str, length: int) -> np.ndarray:
     return vector(value, field, length, allow_inf=True)
 
 
-def _names(t: dict, key: str, size: int, prefix: str) -> tuple[str, ...]:
+def plant_names(t: dict, key: str, size: int, prefix: str) -> tuple[str, ...]:
     v = t.get(key)
     if v is None:
         return tuple(f"{prefix}{i}" for i in range(size))
@@ -90,7 +99,7 @@ def _names(t: dict, key: str, size: int, prefix: str) -> tuple[str, ...]:
     return tuple(v)
 
 
-def _units(t: dict, key: str, size: int) -> tuple[str, ...]:
+def plant_units(t: dict, key: str, size: int) -> tuple[str, ...]:
     v = t.get(key)
     if v is None:
         return ("",) * size
@@ -250,10 +259,6 @@ class CaseFile:
     #: [switching] (optional, issue 9): the contracts of the switching design and its reference
     switching: object = None
 
-    @property
-    def symmetric_outputs(self) -> bool:
-        return bool(np.all(self.y_lo == -self.y_hi)) and self.H_y.shape[0] == 0
-
 
 def read_case_file(path: str | Path) -> CaseFile:
     """Read and check a case file; every error is a one-line :class:`ConfigError` naming file and key."""
@@ -277,24 +282,24 @@ def parse_case(doc: dict, path: str = "") -> CaseFile:
     if missing:
         extra = sorted(set(doc) - set(TOP_LEVEL_KEYS))
         raise ConfigError(f"missing table [{missing[0]}]" + (f" (unknown key {extra[0]} instead?)" if extra else ""))
-    _check_keys(doc, TOP_LEVEL_KEYS, "")
+    check_keys(doc, TOP_LEVEL_KEYS, "")
     p = _table(doc, "plant")
-    _check_keys(p, PLANT_KEYS, "plant.")
+    check_keys(p, PLANT_KEYS, "plant.")
     A, B, C, D = state_space(p.get("A"), p.get("B"), p.get("C"), p.get("D"), "plant.",
                              D_default_zero="D" not in p)
     n, m, q = A.shape[0], B.shape[1], C.shape[0]
     for j in range(m):
         if not np.any(B[:, j]) and not np.any(D[:, j]):
             raise ConfigError(f"plant.B: column {j} is all zeros (and D's too): input {j} does not act on the plant")
-    state_names = _names(p, "state_names", n, "x")
-    input_names = _names(p, "input_names", m, "u")
-    output_names = _names(p, "output_names", q, "y")
-    state_units = _units(p, "state_units", n)
-    input_units = _units(p, "input_units", m)
-    output_units = _units(p, "output_units", q)
+    state_names = plant_names(p, "state_names", n, "x")
+    input_names = plant_names(p, "input_names", m, "u")
+    output_names = plant_names(p, "output_names", q, "y")
+    state_units = plant_units(p, "state_units", n)
+    input_units = plant_units(p, "input_units", m)
+    output_units = plant_units(p, "output_units", q)
 
     c = _table(doc, "constraints")
-    _check_keys(c, CONSTRAINT_KEYS, "constraints.")
+    check_keys(c, CONSTRAINT_KEYS, "constraints.")
     u_lo, u_hi = _box(c, "u_min", "u_max", m, required=True)
     yb = _box(c, "y_min", "y_max", q, required="H_y" not in c)
     y_lo, y_hi = yb if yb is not None else (np.full(q, -np.inf), np.full(q, np.inf))
@@ -311,7 +316,7 @@ def parse_case(doc: dict, path: str = "") -> CaseFile:
         H_y, h_y = np.zeros((0, q)), np.zeros(0)
 
     k = _table(doc, "controller")
-    _check_keys(k, CONTROLLER_KEYS, "controller.")
+    check_keys(k, CONTROLLER_KEYS, "controller.")
     ts = positive(k.get("ts"), "controller.ts")
     N = k.get("horizon")
     if isinstance(N, bool) or not isinstance(N, int) or N < 1 or N > 200:
@@ -338,7 +343,7 @@ def parse_case(doc: dict, path: str = "") -> CaseFile:
     prune_s = positive(k.get("prune_max_seconds", 2.0), "controller.prune_max_seconds")
 
     g = _table(doc, "negotiation")
-    _check_keys(g, NEGOTIATION_KEYS, "negotiation.")
+    check_keys(g, NEGOTIATION_KEYS, "negotiation.")
     contracts, unit = _contracts(g, m, input_units)
     nominal = _nominal(g, m, input_units)
 
@@ -349,7 +354,7 @@ def parse_case(doc: dict, path: str = "") -> CaseFile:
         raise ConfigError(f"reference.targets: expected one of {', '.join(TARGET_SETS)}, got {targets!r}")
 
     rep = _table(doc, "report", required=False)
-    _check_keys(rep, REPORT_KEYS, "report.")
+    check_keys(rep, REPORT_KEYS, "report.")
     for key, v in rep.items():
         if not isinstance(v, str) or not v.endswith(".png") or "/" in v:
             raise ConfigError(f"report.{key}: expected a file name ending in .png, got {v!r}")
@@ -391,7 +396,7 @@ def _switching(doc: dict, m: int, input_units, refs, states, outputs, inputs) ->
         return None
     w = _table(doc, "switching")
     names = [s.name for s in refs]
-    _check_keys(w, ("du_max", "du_max_deg", "t", "t_end", *names), "switching.")
+    check_keys(w, ("du_max", "du_max_deg", "t", "t_end", *names), "switching.")
     try:
         contracts, _ = _contracts({k: w[k] for k in ("du_max", "du_max_deg") if k in w}, m, input_units)
     except ConfigError as exc:
@@ -418,8 +423,6 @@ def _switching(doc: dict, m: int, input_units, refs, states, outputs, inputs) ->
 
 def _composition(doc: dict, input_names, m: int):
     """[composition] (optional): the suppliers of a composite plant, checked (protocol.composition)."""
-    from .composition import parse_composition
-
     return parse_composition(doc.get("composition"), input_names, m)
 
 

@@ -1,22 +1,51 @@
 """Command-line pieces both nodes use: one-line usage errors, checked numbers, Zenoh options,
 and the start-up of every command (:func:`run_command`), which pins BLAS to one thread.
 
-Every bad input ends as one line on stderr and exit status 2 (:data:`EXIT_BAD_INPUT`).
+Every bad input ends as one line on stderr and exit status 2; every exit status of both command
+lines is an :class:`ExitCode`.
 """
 
 from __future__ import annotations
 
 import argparse
+import enum
 import math
 import sys
 from typing import Callable
 
+import numpy  # noqa: F401  (loads numpy's OpenBLAS)
+import scipy.linalg  # noqa: F401  (loads scipy's OpenBLAS)
+from threadpoolctl import threadpool_limits
+
 from .config import ConfigError
+from .keys import DEFAULT_ACTUATOR_ID
 
-__all__ = ["EXIT_BAD_INPUT", "BLAS_EPILOG", "OneLineParser", "number_arg", "add_zenoh_args", "run_command",
-           "pin_blas_threads"]
+__all__ = ["ExitCode", "BLAS_EPILOG", "OneLineParser", "number_arg", "add_zenoh_args", "actuator_id",
+           "run_command", "pin_blas_threads"]
 
-EXIT_BAD_INPUT = 2
+
+class ExitCode(enum.IntEnum):
+    """The exit statuses of ``actuator-node``, ``controller-node`` and the case-study scripts."""
+
+    OK = 0
+    """Done."""
+    FAILED = 1
+    """A demo's process failed (its own status says why)."""
+    BAD_INPUT = 2
+    """Bad input: a flag, a case or actuator file (one line on stderr names the field)."""
+    NO_ACTUATOR = 3
+    """The actuator is absent or does not answer (select: no actuator found)."""
+    NEGOTIATION = 4
+    """The negotiation failed or was refused, the two sides hold different contracts, or the bench
+    refused this controller's session (select: no acceptable contract)."""
+    ACTUATOR_LOST = 5
+    """The actuator was lost during a closed loop."""
+    BENCH_PROTOCOL = 6
+    """The bench broke the state sequence rules."""
+    SUBSTITUTION_REFUSED = 7
+    """``--substitution check``: the replacement actuator is not inside the agreed terms."""
+    INTERRUPTED = 130
+    """Interrupted (Ctrl-C)."""
 
 BLAS_EPILOG = ("BLAS (numpy's and scipy's OpenBLAS) runs on one thread in this process: the matrices are "
                "small, and a second BLAS thread only makes their timing bimodal.")
@@ -33,7 +62,7 @@ class OneLineParser(argparse.ArgumentParser):
         super().__init__(*args, **kwargs)
 
     def error(self, message):
-        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message}\n")
+        self.exit(ExitCode.BAD_INPUT, f"{self.prog}: error: {message}\n")
 
 
 def number_arg(positive: bool = True) -> Callable[[str], float]:
@@ -64,7 +93,18 @@ def add_zenoh_args(p: argparse.ArgumentParser, connect_example: str = "tcp/127.0
     p.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help=f"endpoint of a peer or router to connect to, e.g. {connect_example} (repeatable)")
     p.add_argument("--prefix", default="cascade", help="key expression prefix (default: cascade)")
-    p.add_argument("--id", default="steering", help="the actuator's id in the key expressions (default: steering)")
+    p.add_argument("--id", default=None,
+                   help=f"the actuator's id in the key expressions (default: {DEFAULT_ACTUATOR_ID}; for a composite "
+                        "case, the id of its bench, [composition] bench)")
+
+
+def actuator_id(args, composition=None) -> str:
+    """The actuator id of ``--id``: as given, else a composite case's bench id, else the default."""
+    if args.id is not None:
+        return args.id
+    if composition is not None and composition.bench:
+        return composition.bench
+    return DEFAULT_ACTUATOR_ID
 
 
 #: How long a node in a lockstep loop polls for the other's next message without sleeping, after
@@ -112,15 +152,12 @@ def pin_blas_threads() -> None:
     global _blas_limits
     if _blas_limits is not None:
         return
-    import numpy  # noqa: F401  (loads numpy's OpenBLAS)
-    import scipy.linalg  # noqa: F401  (loads scipy's OpenBLAS)
-    from threadpoolctl import threadpool_limits
-
     _blas_limits = threadpool_limits(limits=1)
 
 
-def run_command(prog: str, fn: Callable[[], int]) -> int:
-    """Run a command body: a :class:`ConfigError` becomes one line and status 2.
+def run_command(prog: str, fn: Callable[[], int], bad_input: tuple[type[Exception], ...] = ()) -> int:
+    """Run a command body: a :class:`ConfigError` (or one of ``bad_input``, the node's own errors
+    of bad input) becomes one line and status 2.
 
     This is the start-up of both command lines (actuator-node and controller-node run every
     command through here), so BLAS is pinned to one thread here, once, before the body runs
@@ -129,8 +166,8 @@ def run_command(prog: str, fn: Callable[[], int]) -> int:
     pin_blas_threads()
     try:
         return fn()
-    except ConfigError as exc:
+    except (ConfigError, *bad_input) as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        return ExitCode.BAD_INPUT
     except KeyboardInterrupt:
-        return 130
+        return ExitCode.INTERRUPTED

@@ -11,28 +11,25 @@ from __future__ import annotations
 
 import functools
 import hashlib
-from math import isfinite
 import re
 import reprlib
 import threading
+from math import isfinite
 from typing import Any, Optional, Union
 
 import msgpack
 from pydantic import ValidationError
 
-from .messages import (
+from .constants import (
     ID_PATTERN,
     MAX_ID_LENGTH,
     MAX_INDEX,
     MAX_INPUTS,
     MAX_STATES,
     MAX_TEXT_LENGTH,
-    MESSAGE_TYPES,
     PROTOCOL_VERSION,
-    ErrorCode,
-    ErrorReply,
-    ProtocolMessage,
 )
+from .messages import MESSAGE_TYPES, ErrorCode, ErrorReply, ProtocolMessage
 
 MAX_PAYLOAD_BYTES = 64 * 1024
 """Largest payload encoded or decoded, in bytes."""

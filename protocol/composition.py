@@ -9,9 +9,9 @@ each supplier's own error through its own channel (docs/math.md, "Composition"):
 
 each W^i declared by supplier i from (A_p, B_p^i, T_s, Delta U^i) with the existing error-set
 request. This module holds what both nodes need: the case file's ``[composition]`` table (which
-supplier drives which input channel; :func:`parse_composition`), the message by which the
-controller opens its session on the bench of a composite plant (:class:`CompositeAcceptance`),
-and the composition rule itself (:func:`compose`).
+supplier drives which input channel; :func:`parse_composition`) and the composition rule itself
+(:func:`compose`). The message by which the controller opens its session on the bench of a
+composite plant is :class:`protocol.messages.CompositeAcceptance`.
 
 The case file (OEM's side)::
 
@@ -30,24 +30,17 @@ Every input channel must be driven by exactly one supplier; ids are distinct val
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Annotated, Literal, Optional
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, Strict, model_validator
 
 from .config import ConfigError
+from .constants import MAX_SUPPLIERS
 from .keys import check_id
-from .messages import (
-    DEFAULT_CONTROLLER_ID, MAX_INPUTS, MESSAGE_TYPES, ErrorSetReply, Identifier, Positive, ProtocolMessage,
-)
 
-__all__ = ["Supplier", "Composition", "parse_composition", "compose", "SupplierTerms", "CompositeAcceptance",
-           "COMPOSITION_KEYS", "SUPPLIER_KEYS", "MAX_SUPPLIERS"]
+__all__ = ["Supplier", "Composition", "parse_composition", "compose", "COMPOSITION_KEYS", "SUPPLIER_KEYS"]
 
 COMPOSITION_KEYS = ("bench", "suppliers")
 SUPPLIER_KEYS = ("id", "inputs", "description")
-#: at most this many suppliers (one input channel each at least: MAX_INPUTS bounds it anyway)
-MAX_SUPPLIERS = MAX_INPUTS
 
 
 @dataclass(frozen=True)
@@ -70,12 +63,6 @@ class Composition:
     @property
     def m(self) -> int:
         return sum(len(s.inputs) for s in self.suppliers)
-
-    def supplier(self, sid: str) -> Supplier:
-        for s in self.suppliers:
-            if s.id == sid:
-                return s
-        raise KeyError(sid)
 
 
 def parse_composition(t, input_names: tuple[str, ...], m: int) -> Composition | None:
@@ -165,52 +152,3 @@ def compose(comp: Composition, n_p: int, parts) -> tuple[np.ndarray, np.ndarray,
         wu[idx] = np.asarray(wu_i, float)
         wx += np.asarray(wx_i, float)
     return du, wx, wu
-
-
-class SupplierTerms(BaseModel):
-    """One supplier's part of a composite contract: its id, the plant input channels it drives and
-    its error-set reply exactly as it sent it (the bench hashes it and asks the supplier whether it
-    holds that contract)."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-    supplier_id: Identifier
-    inputs: Annotated[list[Annotated[int, Strict(), Field(ge=0, lt=MAX_INPUTS)]],
-                      Field(min_length=1, max_length=MAX_INPUTS)]
-    reply: ErrorSetReply
-
-
-class CompositeAcceptance(ProtocolMessage):
-    """The controller opens its session on the bench of a composite plant (payload of the bench's
-    ``contract`` queryable). ``parts`` are the suppliers' replies the controller accepted with each
-    supplier. The bench checks every part against the supplier itself (``contract/current`` for
-    ``controller_id`` must name ``content_hash(reply)``), so the Delta U it enforces per channel is
-    the one each supplier agreed: nobody can make the bench enforce a Delta U that no supplier holds."""
-
-    kind: Literal["composite_acceptance"] = "composite_acceptance"
-    ts: Positive
-    parts: Annotated[list[SupplierTerms], Field(min_length=1, max_length=MAX_SUPPLIERS)]
-    controller_id: Optional[Identifier] = None
-
-    @model_validator(mode="after")
-    def _check(self) -> "CompositeAcceptance":
-        seen: set[int] = set()
-        for p in self.parts:
-            if len(p.reply.du_max) != len(p.inputs):
-                raise ValueError(f"part {p.supplier_id}: {len(p.reply.du_max)} du_max entries for "
-                                 f"{len(p.inputs)} input(s)")
-            if seen & set(p.inputs) or len(set(p.inputs)) != len(p.inputs):
-                raise ValueError(f"part {p.supplier_id}: an input channel appears twice")
-            seen |= set(p.inputs)
-        return self
-
-    @property
-    def owner(self) -> str:
-        return self.controller_id or DEFAULT_CONTROLLER_ID
-
-
-def _register() -> None:
-    MESSAGE_TYPES.setdefault("composite_acceptance", CompositeAcceptance)
-
-
-_register()

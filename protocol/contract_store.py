@@ -27,7 +27,7 @@ import tempfile
 from pathlib import Path
 
 from .config import ConfigError
-from .messages import DEFAULT_CONTROLLER_ID
+from .constants import DEFAULT_CONTROLLER_ID
 
 __all__ = ["save_contract", "load_contract", "clean_temp", "fingerprint", "contract_file", "ContractMismatch",
            "CONTRACT_FILE"]

@@ -19,7 +19,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-from .messages import ID_PATTERN, MAX_ID_LENGTH
+from .constants import ID_PATTERN, MAX_ID_LENGTH
 
 DEFAULT_PREFIX = "cascade"
 DEFAULT_ACTUATOR_ID = "steering"

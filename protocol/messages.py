@@ -33,34 +33,19 @@ from pydantic import (
 )
 from pydantic_core import PydanticCustomError
 
-PROTOCOL_VERSION = 1
-"""Version of every message schema and of the key layout."""
-
-MAX_STATES = 50
-"""Largest plant state dimension n_p accepted."""
-
-MAX_INPUTS = 10
-"""Largest number of commands m accepted."""
-
-MAX_ID_LENGTH = 64
-"""Longest identifier (actuator, request, contract, loop id)."""
-
-MAX_TEXT_LENGTH = 1024
-"""Longest free-text message (characters)."""
-
-MAX_INDEX = 2**63 - 1
-#: Most cells of [0, T_s] an error-set request may ask inter-sample bounds for.
-MAX_INTERSAMPLE_CELLS = 64
-"""Largest sequence number or sampling index (fits a msgpack int64)."""
-
-VIOLATION_TOL = 1e-9
-"""A true value counts as a constraint violation when |value| / limit > 1 + VIOLATION_TOL."""
-
-DEFAULT_CONTROLLER_ID = "controller"
-"""The controller id a message means when it names none (``controller-node run``'s default)."""
-
-ID_PATTERN = r"^[A-Za-z0-9_-]+$"
-"""Identifiers are also Zenoh key chunks, hence this small alphabet."""
+from .constants import (
+    DEFAULT_CONTROLLER_ID,
+    ID_PATTERN,
+    MAX_ID_LENGTH,
+    MAX_INDEX,
+    MAX_INPUTS,
+    MAX_INTERSAMPLE_CELLS,
+    MAX_OFFERS,
+    MAX_STATES,
+    MAX_SUPPLIERS,
+    MAX_TEXT_LENGTH,
+    PROTOCOL_VERSION,
+)
 
 
 class ErrorCode(enum.StrEnum):
@@ -92,6 +77,11 @@ class ErrorCode(enum.StrEnum):
     """The request needs a contract session it does not prove (missing or wrong ``auth``)."""
     CONFLICT = "CONFLICT"
     """The request collides with a running loop or another controller's session."""
+    LOOP_RUNNING = "LOOP_RUNNING"
+    """The bench is running another controller's loop: retry once it has ended (with backoff)."""
+    UNKNOWN_CONTRACT = "UNKNOWN_CONTRACT"
+    """The acceptance names no reply this actuator process sent (it was restarted since, or the
+    terms differ): ask for the error sets again and accept the new reply."""
 
 
 # ---------------------------------------------------------------- field types
@@ -232,8 +222,6 @@ class ProtocolMessage(BaseModel):
         return np.array(value, dtype=np.float64)
 
 
-MAX_OFFERS = 64
-"""Most (T_s, Delta U) pairs an actuator's menu may list."""
 
 
 class Offer(BaseModel):
@@ -549,7 +537,7 @@ class LoopStart(ProtocolMessage):
 
 #: the longest transition a switch-bounds request may ask for (samples after the switch). The reply
 #: has steps + 1 rows, and every decoder reads at most 64 entries per array (protocol.codec), so 63
-#: (the switching design asks for 60: controller_node.switch_loop.MAX_DWELL)
+#: (the switching design asks for 60: controller_node.design.switching.MAX_DWELL)
 MAX_SWITCH_STEPS = 63
 
 
@@ -653,6 +641,48 @@ class BenchReport(ProtocolMessage):
     deadline_misses: Index = 0
 
 
+class SupplierTerms(BaseModel):
+    """One supplier's part of a composite contract: its id, the plant input channels it drives and
+    its error-set reply exactly as it sent it (the bench hashes it and asks the supplier whether it
+    holds that contract)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    supplier_id: Identifier
+    inputs: Annotated[list[Annotated[int, Strict(), Field(ge=0, lt=MAX_INPUTS)]],
+                      Field(min_length=1, max_length=MAX_INPUTS)]
+    reply: ErrorSetReply
+
+
+class CompositeAcceptance(ProtocolMessage):
+    """The controller opens its session on the bench of a composite plant (payload of the bench's
+    ``contract`` queryable). ``parts`` are the suppliers' replies the controller accepted with each
+    supplier. The bench checks every part against the supplier itself (``contract/current`` for
+    ``controller_id`` must name ``content_hash(reply)``), so the Delta U it enforces per channel is
+    the one each supplier agreed: nobody can make the bench enforce a Delta U that no supplier holds."""
+
+    kind: Literal["composite_acceptance"] = "composite_acceptance"
+    ts: Positive
+    parts: Annotated[list[SupplierTerms], Field(min_length=1, max_length=MAX_SUPPLIERS)]
+    controller_id: Optional[Identifier] = None
+
+    @model_validator(mode="after")
+    def _check(self) -> "CompositeAcceptance":
+        seen: set[int] = set()
+        for p in self.parts:
+            if len(p.reply.du_max) != len(p.inputs):
+                raise ValueError(f"part {p.supplier_id}: {len(p.reply.du_max)} du_max entries for "
+                                 f"{len(p.inputs)} input(s)")
+            if seen & set(p.inputs) or len(set(p.inputs)) != len(p.inputs):
+                raise ValueError(f"part {p.supplier_id}: an input channel appears twice")
+            seen |= set(p.inputs)
+        return self
+
+    @property
+    def owner(self) -> str:
+        return self.controller_id or DEFAULT_CONTROLLER_ID
+
+
 MESSAGE_TYPES: dict[str, type[ProtocolMessage]] = {
     cls.model_fields["kind"].default: cls
     for cls in (
@@ -669,6 +699,7 @@ MESSAGE_TYPES: dict[str, type[ProtocolMessage]] = {
         BenchReport,
         SwitchBoundsRequest,
         SwitchBoundsReply,
+        CompositeAcceptance,
     )
 }
 """Every message class, by its ``kind``."""
@@ -688,6 +719,7 @@ Message = Annotated[
         BenchReport,
         SwitchBoundsRequest,
         SwitchBoundsReply,
+        CompositeAcceptance,
     ],
     Field(discriminator="kind"),
 ]

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from actuator_node.model import ActuatorModel
+from actuator_node.core.model import ActuatorModel
 
 ROOT = Path(__file__).resolve().parent.parent
 CASE = ROOT / "cases" / "vehicle_steering.toml"
@@ -48,8 +48,8 @@ def random_cs(seed: int, n_p: int, m: int, unstable: bool, ts: float = 0.2, w_fr
     step's effect. ``unstable`` moves the slowest mode into the right half plane. Returns the
     constraint set, Q, R and the equilibrium direction of output 0 (tests/test_implicit.py and
     benchmarks/bench_implicit.py use the same systems)."""
-    from controller_node.constraints import Limits, constraint_set
-    from controller_node.plant import Plant
+    from controller_node.core.constraints import Limits, constraint_set
+    from controller_node.core.model import Plant
 
     rng = np.random.default_rng(seed)
     A = random_stable(rng, n_p, 0.3, 4.0)
@@ -66,8 +66,8 @@ def random_cs(seed: int, n_p: int, m: int, unstable: bool, ts: float = 0.2, w_fr
 def random_cascade(seed: int, n_p: int, m: int, unstable: bool, ts: float = 0.2, wx: float = 0.005):
     """A random plant (1) with n_p outputs |y| <= 1 (so C_0 is bounded), |u| <= 1, |Delta u| <= 0.2
     and W_x = {|w| <= wx}; ``unstable`` shifts the slowest eigenvalue to +0.1 .. +0.3."""
-    from controller_node.constraints import Limits, constraint_set
-    from controller_node.plant import Plant
+    from controller_node.core.constraints import Limits, constraint_set
+    from controller_node.core.model import Plant
 
     rng = np.random.default_rng(seed)
     A = random_stable(rng, n_p, 0.3, 3.0)
@@ -93,7 +93,8 @@ def zenoh_session(connect_port: int):
 
 def ask(session, key, payload: bytes, timeout=5.0):
     """One query that must get exactly one reply: ("ok", payload bytes) or ("err", ErrorReply)."""
-    from protocol import ErrorReply, decode
+    from protocol.codec import decode
+    from protocol.messages import ErrorReply
 
     replies = list(session.get(key, payload=payload, timeout=timeout))
     assert len(replies) == 1, f"expected exactly one reply on {key}, got {len(replies)}"
@@ -109,11 +110,11 @@ def controller(port: int, out, *extra, env=None, **kw):
     import subprocess
     import sys
 
-    from casestudy.demo import _env
+    from casestudy.processes import node_env
 
     cmd = [sys.executable, "-m", "controller_node", "run", "--plant", str(CASE), "--connect", f"tcp/127.0.0.1:{port}",
            "--listen", "tcp/127.0.0.1:0", "--out", str(out), *extra]
-    return subprocess.Popen(cmd, env={**_env(), **(env or {})}, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+    return subprocess.Popen(cmd, env={**node_env(), **(env or {})}, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, **kw)
 
 
@@ -126,7 +127,7 @@ def _actuator_factory():
         import os
         import signal
 
-        from casestudy.demo import free_port, start_actuator, stop
+        from casestudy.processes import free_port, start_actuator, stop
 
         procs = []
 
@@ -173,8 +174,8 @@ class ControllerSession:
     """
 
     def __init__(self, session, keys, controller_id: str = "controller", du_max=None, case=CASE, ts=None):
-        from controller_node.case import load_case
-        from controller_node.remote import ZenohActuatorPort
+        from controller_node.design.case import load_case
+        from controller_node.node.remote import ZenohActuatorPort
 
         c = load_case(case)
         self.port = ZenohActuatorPort(session, keys, timeout=5.0, retries=1, controller_id=controller_id)
@@ -186,15 +187,15 @@ class ControllerSession:
         self.controller_id = controller_id
 
     def loop_start(self, loop_id: str, purpose: str = "reset"):
-        from protocol import LoopStart
         from protocol.auth import request_tag
+        from protocol.messages import LoopStart
 
         cid = None if self.controller_id == "controller" else self.controller_id
         return LoopStart(loop_id=loop_id, controller_id=cid, auth=request_tag(self.key, purpose, loop_id))
 
     def command(self, loop_id: str, seq: int, k: int, u):
-        from protocol import Command
         from protocol.auth import command_tag
+        from protocol.messages import Command
 
         u = [float(v) for v in np.atleast_1d(u)]
         return Command(loop_id=loop_id, seq=seq, k=k, u=u, auth=command_tag(self.key, loop_id, seq, k, u))

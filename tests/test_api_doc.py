@@ -5,11 +5,10 @@ from __future__ import annotations
 import re
 
 import pytest
+from helpers import ROOT
 
 import actuator_node
 import controller_node
-
-from helpers import ROOT
 
 
 def test_worked_example_runs(monkeypatch, capsys):
@@ -20,6 +19,8 @@ def test_worked_example_runs(monkeypatch, capsys):
     exec(compile("\n".join(blocks), "docs/api.md", "exec"), {"__name__": "api_doc"})
     out = capsys.readouterr().out
     assert "certified: True" in out and "reachable: False" in out and "solved: True" in out
+    # the dozen lines: the robust design of Algorithm 1 violates nothing of the true cascade
+    assert "violations: 0 " in out
 
 
 @pytest.mark.parametrize("pkg", [controller_node, actuator_node])
@@ -30,8 +31,9 @@ def test_all_is_complete(pkg):
 
 @pytest.mark.parametrize("pkg", [controller_node, actuator_node])
 def test_no_export_hides_a_submodule(pkg):
-    """``import actuator_node.error_sets as es`` must give the module, not an exported function."""
+    """``import actuator_node.core.error_sets as es`` must give the module, not an exported function."""
     from pathlib import Path
 
-    modules = {p.stem for p in Path(pkg.__file__).parent.glob("*.py")}
+    here = Path(pkg.__file__).parent
+    modules = {p.stem for p in here.glob("*.py")} | {p.name for p in here.iterdir() if (p / "__init__.py").exists()}
     assert not (set(pkg.__all__) & modules)

@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import numpy as np
+from helpers import ACTUATOR, CASE
 from scipy.integrate import solve_ivp
 
-from actuator_node.bench import Bench, load_plant_truth
-from actuator_node.model import load_actuator
-
-from helpers import ACTUATOR, CASE
+from actuator_node.files import load_actuator
+from actuator_node.sim.bench import Bench, load_plant_truth
 
 
 def test_bench_matches_ode_of_the_cascade():

@@ -6,10 +6,9 @@ import json
 
 import numpy as np
 import pytest
+from helpers import ACTUATOR, CASE
 
 from casestudy.reproduce import reproduce
-
-from helpers import ACTUATOR, CASE
 
 
 @pytest.fixture(scope="module")

@@ -6,12 +6,11 @@ import re
 
 import numpy as np
 import pytest
-
-from actuator_node.bench import load_bench_case
-from controller_node.case import load_case
-from protocol.config import ConfigError
-
 from helpers import CASE
+
+from actuator_node.sim.bench import load_bench_case
+from controller_node.design.case import load_case
+from protocol.config import ConfigError
 
 BASE = CASE.read_text()
 

@@ -9,10 +9,9 @@ import subprocess
 import sys
 
 import pytest
-
-from casestudy.demo import _env, free_port, start_actuator, stop
-
 from helpers import ROOT
+
+from casestudy.processes import free_port, node_env, start_actuator, stop
 
 CASES = ROOT / "cases"
 
@@ -20,7 +19,7 @@ CASES = ROOT / "cases"
 def run_controller(case, port, out, *extra, timeout=240):
     return subprocess.run([sys.executable, "-m", "controller_node", "run", "--plant", str(case),
                            "--connect", f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0",
-                           "--out", str(out), *extra], env=_env(), capture_output=True, text=True, timeout=timeout)
+                           "--out", str(out), *extra], env=node_env(), capture_output=True, text=True, timeout=timeout)
 
 
 @pytest.mark.parametrize("name, contract", [("quadruple_tank", ["0.5", "0.5"]), ("servo", ["10"])])
@@ -52,5 +51,5 @@ def test_a_misspelled_key_is_refused_by_both_nodes(tmp_path):
     assert r.returncode == 2 and "x_mx" in r.stderr and "Traceback" not in r.stderr
     a = subprocess.run([sys.executable, "-m", "actuator_node", "serve", "--actuator", str(CASES / "servo_actuator.toml"),
                         "--bench-case", str(bad), "--listen", f"tcp/127.0.0.1:{free_port()}"],
-                       env=_env(), capture_output=True, text=True, timeout=60)
+                       env=node_env(), capture_output=True, text=True, timeout=60)
     assert a.returncode == 2 and "x_mx" in a.stderr and "Traceback" not in a.stderr

@@ -23,8 +23,8 @@ from protocol.messages import (
     MESSAGE_TYPES,
     ActuatorDeclaration,
     Command,
-    ContractAck,
     ContractAcceptance,
+    ContractAck,
     ErrorCode,
     ErrorReply,
     ErrorSetReply,
@@ -442,8 +442,9 @@ def test_fast_path_for_states_and_commands_agrees_with_pydantic(monkeypatch):
     accepted types; every variant below (valid or not) must give what the full validation gives."""
     import copy
 
-    from protocol import Command, PlantState, codec
+    from protocol import codec
     from protocol.codec import _decode
+    from protocol.messages import Command, PlantState
 
     def outcome(payload):
         try:
@@ -487,7 +488,8 @@ def test_loop_encoders_and_constructor_agree_with_the_models():
     and refuse what the models refuse; decode's constructor builds what model_construct builds."""
     import pydantic
 
-    from protocol import Command, PlantState, codec
+    from protocol import codec
+    from protocol.messages import Command, PlantState
 
     for auth in (None, "ab" * 16):
         for u in ([0.1], [0.1, -2.5]):
@@ -517,8 +519,8 @@ def test_the_loops_lane_for_plant_states_takes_only_what_decode_builds_the_same(
     None (the caller decodes the full way), and it never raises."""
     import copy
 
-    from protocol import PlantState
     from protocol.codec import decode_plant_state
+    from protocol.messages import PlantState
 
     good = {"schema_version": 1, "kind": "plant_state", "loop_id": "L-1", "seq": 3, "k": 3, "t": 0.9,
             "x_p": [0.1, -0.2], "u_held": [0.01], "auth": "ab" * 16, "realtime": False}
@@ -549,8 +551,8 @@ def test_the_loops_lane_for_plant_states_takes_only_what_decode_builds_the_same(
 @settings(max_examples=500)
 @given(st.data())
 def test_the_loops_lane_never_raises_and_agrees_on_corrupted_states(data):
-    from protocol import PlantState
     from protocol.codec import decode_plant_state
+    from protocol.messages import PlantState
 
     payload = bytearray(encode(PlantState(loop_id="L-1", seq=3, k=3, t=0.9, x_p=[0.1, -0.2], u_held=[0.01],
                                           auth="ab" * 16)))

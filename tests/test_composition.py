@@ -14,24 +14,25 @@ import sys
 
 import numpy as np
 import pytest
-
-from actuator_node.bench import Bench, load_plant_truth, zoh
-from actuator_node.composite import compose_actuators
-from actuator_node.error_sets import error_sets
-from actuator_node.model import load_actuator
-from actuator_node.port import LocalActuatorPort
-from casestudy.composition import local_parts, start_composite, supplier_files
-from casestudy.demo import _env, free_port, start_actuator, stop
-from controller_node.case import load_case
-from controller_node.composition import CompositePort
-from controller_node.design import negotiate_design
-from controller_node.negotiation import NegotiationError
-from protocol import ErrorSetReply, Keys, encode
-from protocol.casefile import parse_case, read_case_file
-from protocol.composition import CompositeAcceptance, SupplierTerms
-from protocol.config import ConfigError, load_toml
-
 from helpers import ROOT, ask, wait_alive, zenoh_session
+
+from actuator_node.core.error_sets import error_sets
+from actuator_node.core.port import LocalActuatorPort
+from actuator_node.files import load_actuator
+from actuator_node.node.composite import compose_actuators
+from actuator_node.sim.bench import Bench, load_plant_truth, zoh
+from casestudy.cases import local_parts, supplier_files
+from casestudy.composition import start_composite
+from casestudy.processes import free_port, node_env, start_actuator, stop
+from controller_node.core.negotiation import NegotiationError
+from controller_node.design.build import negotiate_design
+from controller_node.design.case import load_case
+from controller_node.node.composition import CompositePort
+from protocol.casefile import parse_case, read_case_file
+from protocol.codec import encode
+from protocol.config import ConfigError, load_toml
+from protocol.keys import Keys
+from protocol.messages import CompositeAcceptance, ErrorSetReply, SupplierTerms
 
 CASE = ROOT / "cases" / "quadruple_tank_two_vendors.toml"
 FILES = supplier_files(CASE)
@@ -165,11 +166,11 @@ def test_bad_composite_case_and_bench_flags_exit_2(tmp_path):
     bad = tmp_path / "two.toml"
     bad.write_text(CASE.read_text().replace('inputs = ["v2"]', 'inputs = ["v1"]'))
     r = subprocess.run([sys.executable, "-m", "controller_node", "run", "--plant", str(bad), "--wait", "1",
-                        "--out", str(tmp_path)], env=_env(), capture_output=True, text=True, timeout=60)
+                        "--out", str(tmp_path)], env=node_env(), capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "already driven by supplier 'pump_a'" in r.stderr and "Traceback" not in r.stderr
     r = subprocess.run([sys.executable, "-m", "actuator_node", "bench", "--bench-case", str(CASE),
                         "--bench-actuator", f"pump_a={FILES['pump_a']}", "--bench-actuator", f"pump_c={FILES['pump_b']}"],
-                       env=_env(), capture_output=True, text=True, timeout=60)
+                       env=node_env(), capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "'pump_c' is not a supplier of the case; suppliers: pump_a, pump_b" in r.stderr
 
 
@@ -177,7 +178,7 @@ def test_bad_composite_case_and_bench_flags_exit_2(tmp_path):
 
 @pytest.fixture(scope="module")
 def nodes():
-    env = _env()
+    env = node_env()
     ports = {"pump_a": free_port(), "pump_b": free_port()}
     procs, eps = start_composite(CASE, env, ports, free_port())
     yield procs, eps, ports
@@ -190,7 +191,7 @@ def _controller(case, eps, out, *extra):
            "--out", str(out), "--wait", "10", *extra]
     for ep in eps:
         cmd += ["--connect", ep]
-    return subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=180)
+    return subprocess.run(cmd, env=node_env(), capture_output=True, text=True, timeout=180)
 
 
 def test_two_vendors_and_the_bench_over_zenoh_no_violation(nodes, tmp_path):

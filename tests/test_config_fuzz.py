@@ -29,11 +29,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, Phase, given, settings, strategies as st
+from hypothesis import HealthCheck, Phase, given, settings
+from hypothesis import strategies as st
 
-from actuator_node.bench import load_bench_case
-from actuator_node.model import load_actuator
-from controller_node.plant import load_case, load_plant
+from actuator_node.files import load_actuator
+from actuator_node.sim.bench import load_bench_case
+from controller_node.design.case import load_case, load_plant
 from protocol.config import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]

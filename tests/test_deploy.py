@@ -98,7 +98,7 @@ def services(compose) -> dict:
 
 
 def scripts() -> dict[str, str]:
-    """Console scripts of the package: name -> module (``actuator-node`` -> ``actuator_node.__main__``)."""
+    """Console scripts of the package: name -> module (``actuator-node`` -> ``actuator_node.cli``)."""
     table = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
     return {name: target.split(":")[0] for name, target in table.items()}
 
@@ -321,7 +321,8 @@ def test_image_default_command_works():
 def test_dockerignore_keeps_what_the_image_needs():
     ignore = [p.strip() for p in DOCKERIGNORE.read_text().splitlines() if p.strip() and not p.startswith("#")]
     assert not any(p.startswith("!") for p in ignore), "keep it to plain exclusions (checked here by fnmatch)"
-    needed = ["pyproject.toml", "cases", *tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]]
+    found = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]["include"]
+    needed = ["pyproject.toml", "cases", *(p for p in found if "." not in p)]   # the top-level packages
     for path in needed:
         assert (ROOT / path).exists()
         for pat in ignore:

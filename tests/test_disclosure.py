@@ -1,4 +1,4 @@
-"""Disclosure control (actuator_node.disclosure) and the fit attack it is measured against.
+"""Disclosure control (actuator_node.core.disclosure) and the fit attack it is measured against.
 
 The fit (casestudy.disclosure_fit) recovers omega_n and zeta of the vehicle's actuator from its
 error-set replies using only the announced structure (second order, unit gain, C_a = [1, 0]).
@@ -20,17 +20,24 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, strategies as st
+from helpers import ACTUATOR, CASE
+from hypothesis import given
+from hypothesis import strategies as st
 from threadpoolctl import threadpool_limits
 
-from actuator_node.disclosure import MENU_REL_TOL, Disclosure, load_menu, round_down, round_up
-from actuator_node.model import load_actuator
-from casestudy.disclosure_fit import (FitResult, consistent_set, fit_second_order, is_consistent, replies_for,
-                                      slabs)
-from controller_node.case import load_case
+from actuator_node.core.disclosure import MENU_REL_TOL, Disclosure, round_down, round_up
+from actuator_node.core.errors import RequestError, SettingError
+from actuator_node.files import load_actuator, load_menu
+from casestudy.disclosure_fit import (
+    FitResult,
+    consistent_set,
+    fit_second_order,
+    is_consistent,
+    replies_for,
+    slabs,
+)
+from controller_node.design.case import load_case
 from protocol.config import ConfigError
-
-from helpers import ACTUATOR, CASE
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -120,7 +127,7 @@ def test_free_requests_at_many_ts_narrow_the_set_more_than_a_menu(vehicle):
     du = float(case.nominal_du_max[0])
     menu = ((case.ts, (du,)), (case.ts, (du / 3,)))
     on_menu = Disclosure(round_digits=2, menu=menu)
-    with pytest.raises(ConfigError, match="not on the menu"):
+    with pytest.raises(RequestError, match="not on the menu"):
         replies_for(act, A_p, B_p, [(0.1, [du])], on_menu)
     menu_replies = replies_for(act, A_p, B_p, [(t, list(d)) for t, d in menu], on_menu)
     free = Disclosure(round_digits=2)
@@ -224,7 +231,7 @@ def test_bounds_and_horizon():
     assert not Disclosure().active and Disclosure(2).active and Disclosure(menu=((0.3, (0.1,)),)).active
     assert Disclosure().horizon(42) == 42 and Disclosure(3).horizon(42) == 64 and Disclosure(3).horizon(64) == 64
     for bad in (0, 16, True, 2.0, "3"):
-        with pytest.raises(ConfigError, match="round-digits"):
+        with pytest.raises(SettingError, match="round-digits"):
             Disclosure(round_digits=bad)
 
 
@@ -239,7 +246,7 @@ def test_declared_range_is_rounded_inward():
 
 def test_declared_range_refuses_to_empty_a_range():
     # [0.12, 0.14] to one digit inward: [0.2, 0.1]
-    with pytest.raises(ConfigError, match=r"round-digits 1: rounding U_a inward empties input 1"):
+    with pytest.raises(SettingError, match=r"round-digits 1: rounding U_a inward empties input 1"):
         Disclosure(1).declared_range(np.array([-1.0, 0.12]), np.array([1.0, 0.14]))
     assert Disclosure(2).declared_range(np.array([0.12]), np.array([0.14])) == ([0.12], [0.14])
 

@@ -21,15 +21,21 @@ import sys
 
 import numpy as np
 import pytest
-
-import actuator_node.error_sets as es
-from actuator_node.bench import Bench, PlantTruth, zoh
-from actuator_node.error_sets import ActuatorTooSlow, error_gains, error_sets, sampled_channels
-from actuator_node.model import ActuatorModel, load_actuator
-from protocol.config import ConfigError
-from controller_node.plant import load_case
-
 from helpers import ACTUATOR, CASE, ROOT, random_actuator, random_plant
+
+import actuator_node.core.error_sets as es
+from actuator_node.core.error_sets import (
+    ActuatorTooSlow,
+    error_gains,
+    error_sets,
+    sampled_channels,
+)
+from actuator_node.core.errors import ModelError, RequestError
+from actuator_node.core.model import ActuatorModel
+from actuator_node.files import load_actuator
+from actuator_node.sim.bench import Bench, PlantTruth, zoh
+from controller_node.design.case import load_case
+from protocol.config import ConfigError
 
 
 def _errors(act, A_p, B_p, ts, dus: np.ndarray):
@@ -167,7 +173,7 @@ def test_bad_arguments_name_the_field(kwargs, field):
     case = load_case(CASE)
     args = dict(A_p=case.plant.A, B_p=case.plant.B, ts=0.3, du_max=[0.005])
     args.update(kwargs)
-    with pytest.raises(ConfigError, match=field):
+    with pytest.raises(RequestError, match=field):
         error_sets(act, args["A_p"], args["B_p"], args["ts"], args["du_max"])
 
 
@@ -179,7 +185,7 @@ def _reference_l1_sums(Ls, Abar, R):
     n = Abar.shape[0]
     rho = float(np.max(np.abs(np.linalg.eigvals(Abar))))
     if not rho < es.MAX_SPECTRAL_RADIUS:
-        raise ConfigError("too slow")
+        raise RequestError("too slow")
     P = np.eye(n)
     S_b = 0.0
     for _ in range(es.MAX_HORIZON):
@@ -189,7 +195,7 @@ def _reference_l1_sums(Ls, Abar, R):
         if q <= 0.5:
             break
     else:
-        raise ConfigError("too slow")
+        raise RequestError("too slow")
     K = S_b / (1.0 - q)
     Lall = np.vstack(Ls)
     scale = np.linalg.norm(Lall, axis=1)[:, None] * np.linalg.norm(R, axis=0)[None, :] * K
@@ -204,7 +210,7 @@ def _reference_l1_sums(Ls, Abar, R):
         if np.all(tail <= np.maximum(es.TAIL_REL_TOL * total, es.TAIL_ABS_TOL)):
             break
     else:
-        raise ConfigError("too slow")
+        raise RequestError("too slow")
     cuts = np.cumsum([0] + [L.shape[0] for L in Ls])
     sums = [(total + tail)[i:j] for i, j in zip(cuts[:-1], cuts[1:])]
     tails = [tail[i:j] for i, j in zip(cuts[:-1], cuts[1:])]
@@ -345,7 +351,7 @@ def test_too_slow_refused_before_any_loop(monkeypatch, tau):
     with pytest.raises(ActuatorTooSlow) as info:
         error_sets(act, case.plant.A, case.plant.B, 0.3, [0.01])
     msg = str(info.value)
-    assert msg.startswith("ts: ") and isinstance(info.value, ConfigError)
+    assert msg.startswith("ts: ") and isinstance(info.value, RequestError)
     assert "too slow for this sampling period; use a longer T_s" in msg
     assert f"{es.MAX_HORIZON} sampling periods" in msg and "6000 s at ts = 0.3 s" in msg
     # nothing about the private dynamics: no spectral radius, no time constant
@@ -366,7 +372,7 @@ def test_too_slow_beyond_the_prediction_refused_at_the_cap():
     with pytest.raises(ActuatorTooSlow, match=r"^ts: the actuator is too slow for this sampling period; "
                                               r"use a longer T_s \(.*20000 sampling periods, 20000 s at ts = 1 s\)$"):
         error_gains(act, A_p, B_p, 1.0)
-    with pytest.raises(ConfigError, match="too slow"):
+    with pytest.raises(RequestError, match="too slow"):
         _reference_l1_sums(Ls, Abar, R)   # the per-step loop refuses it too
 
 
@@ -453,7 +459,7 @@ def test_undeclared_non_unit_gain_mentions_dc_gain(tmp_path):
     assert "is not the identity" in msg and "the paper requires unit dc gain" in msg
     assert "dc_gain = [2.5]" in msg and "\n" not in msg
     # a gain that is not diagonal cannot be declared; the hint says what can
-    with pytest.raises(ConfigError, match=r"dc_gain = \[k_1, \.\.\., k_m\]"):
+    with pytest.raises(ModelError, match=r"dc_gain = \[k_1, \.\.\., k_m\]"):
         ActuatorModel.from_matrices(-np.eye(2), np.eye(2), [[1.0, 0.5], [0.0, 1.0]], None, [-1, -1], [1, 1])
 
 

@@ -16,18 +16,36 @@ import time
 import numpy as np
 import pytest
 import zenoh
+from helpers import (  # noqa: F401
+    ACTUATOR,
+    CASE,
+    ROOT,
+    ControllerSession,
+    actuator,
+    controller,
+    genuine_state,
+    wait_alive,
+    zenoh_session,
+)
+from helpers import ask as ask_bytes
 
-from casestudy.demo import free_port, start_actuator, stop
-from controller_node.monitor import ContractMonitor
-from controller_node.negotiation import negotiate
-from controller_node.plant import load_case
-from controller_node.remote import ActuatorUnavailable, BenchProtocolError, RemoteError, ZenohActuatorPort, ZenohBench
-from protocol import Command, ContractAck, Keys, LoopStart, PlantState, decode, encode
+from casestudy.processes import free_port, start_actuator, stop
+from controller_node.core.monitor import ContractMonitor
+from controller_node.core.mpc.target import TargetCalculator
+from controller_node.core.negotiation import negotiate
+from controller_node.design.case import load_case
+from controller_node.node.bench import ZenohBench
+from controller_node.node.errors import (
+    ActuatorUnavailable,
+    BenchProtocolError,
+    RemoteError,
+)
+from controller_node.node.remote import ZenohActuatorPort
 from protocol.auth import command_tag, new_session_key, request_tag, state_tag, tag_ok
+from protocol.codec import decode, encode
+from protocol.keys import Keys
+from protocol.messages import Command, ContractAck, LoopStart, PlantState
 from protocol.session import make_config
-
-from helpers import ACTUATOR, CASE, ROOT, ControllerSession, actuator, controller, wait_alive, zenoh_session  # noqa: F401
-from helpers import ask as ask_bytes, genuine_state
 
 KEYS = Keys()
 SLOW = ROOT / "tests" / "data" / "slow_actuator.toml"
@@ -159,7 +177,7 @@ def test_controller_killed_during_closed_loop(actuator, tmp_path):
         # cannot start a loop, nor can a peer accept a contract under the controller's id
         other = ControllerSession(obs, KEYS, controller_id="observer")
         kind, err = ask(obs, KEYS.bench_reset, other.loop_start("obs-1"))
-        assert kind == "err" and err.code == "CONFLICT", err
+        assert kind == "err" and err.code == "LOOP_RUNNING", err
         with pytest.raises(RemoteError) as exc:
             ControllerSession(obs, KEYS)
         assert exc.value.code == "CONFLICT"
@@ -279,7 +297,7 @@ def test_bench_drops_stale_duplicate_and_foreign_commands(actuator):
         kind, st0 = ask(s, KEYS.bench_reset, cs.loop_start("L"))
         assert kind == "ok" and st0.k == 0 and cs.genuine(st0)
         kind, err = ask(s, KEYS.bench_reset, intruder.loop_start("L2"))
-        assert kind == "err" and err.code == "CONFLICT"                   # the bench runs cs's loop
+        assert kind == "err" and err.code == "LOOP_RUNNING"               # the bench runs cs's loop
 
         def send(cmd):
             pub.put(encode(cmd))
@@ -610,7 +628,7 @@ def test_lockstep_loop_stepped_in_the_callback_keeps_every_rule(busy_poll):
     ActuatorUnavailable, an error of the step (or of its after()) is raised to the caller, a full
     run gives one command per instant with strictly increasing sequence numbers, after() follows
     every command, and afterwards the bench takes states in its callback again (apply works)."""
-    from controller_node.loop import Observation
+    from controller_node.core.loop import Observation
 
     key = new_session_key()
     plan = {"mode": "ok"}
@@ -697,7 +715,7 @@ def test_after_runs_once_per_command_and_before_the_next_step():
     is stepped on another thread before the thread that sent command k has run its after(). The
     step then runs after() of k first, and the sender's late after() does nothing; every command
     gets exactly one after(), in order, and none before its command was put."""
-    from controller_node.lockstep import _Lockstep, _Run
+    from controller_node.node.lockstep import Lockstep, LockstepRun
 
     events = []
 
@@ -709,7 +727,7 @@ def test_after_runs_once_per_command_and_before_the_next_step():
         def after(self):
             events.append("after")
 
-    class Bench(_Lockstep):
+    class Bench(Lockstep):
         def __init__(self):
             self._run_lock, self._last_state_seq = threading.Lock(), 0
 
@@ -720,7 +738,7 @@ def test_after_runs_once_per_command_and_before_the_next_step():
             events.append(f"put {data.decode()}")
 
     b = Bench()
-    run = _Run("L", Handler(), 0)
+    run = LockstepRun("L", Handler(), 0)
     run.owed = 0                                          # command 0 has left, its after() not run yet
     data = b._step_locked(run, 1, 1, [0.0, 0.0], None)    # state 1, stepped on the other thread
     assert events == ["after", "step 1"] and run.owed == 1
@@ -739,8 +757,8 @@ def test_busy_polling_changes_no_command(actuator):
     latency is measured in every case. So does the polling thread on a CPU of its own
     (``loop_cpu``, where this process may run on two CPUs or more): it steps the loop on that CPU
     alone, and has its CPUs back afterwards."""
-    from controller_node.loop import ControlLoop, drive
-    from controller_node.mpc import MPC
+    from controller_node.core.loop import ControlLoop, drive
+    from controller_node.core.mpc.mpc import MPC
     from protocol.session import wait_for_liveliness
 
     case = load_case(CASE)
@@ -760,7 +778,8 @@ def test_busy_polling_changes_no_command(actuator):
             for ctl_poll, cpu in [(0.005, None), (0.0, None), *pinned]:
                 zb = ZenohBench(s, KEYS, timeout=5, busy_poll=ctl_poll, loop_cpu=cpu)
                 zb.bind(p.controller_id, p.session_key)
-                loop = ControlLoop(mpc, model, case.reference, case.ref_index, neg.contract.u_lo, neg.contract.u_hi,
+                target = TargetCalculator(model, mpc.C, case.references)
+                loop = ControlLoop(mpc, model, case.reference, target, neg.contract.u_lo, neg.contract.u_hi,
                                    case.ts)
                 seen, step = [], loop.step
 
@@ -778,7 +797,7 @@ def test_busy_polling_changes_no_command(actuator):
                 if cpu is not None:     # the first step runs before the loop polls; every later one on the CPU
                     assert len(seen) == 40 and all(c == {cpu} for c in seen[1:]), seen
                     assert os.sched_getaffinity(0) == set(cpus)
-                runs[(bench_ms, ctl_poll, cpu)] = trace["u"]
+                runs[(bench_ms, ctl_poll, cpu)] = trace.u
         finally:
             s.close()
     assert any(key[2] is not None for key in runs) == (len(os.sched_getaffinity(0)) >= 2)
@@ -791,9 +810,9 @@ def test_busy_polling_changes_no_command(actuator):
 def test_bench_command_reader_ends_with_the_service():
     """The bench's command reader (a thread on a Zenoh FIFO channel) ends when the service is
     closed, and a command it cannot use (malformed, foreign) does not end it."""
-    from actuator_node.bench import load_bench_case
-    from actuator_node.model import load_actuator
-    from actuator_node.service import ActuatorService
+    from actuator_node.files import load_actuator
+    from actuator_node.node.service import ActuatorService
+    from actuator_node.sim.bench import load_bench_case
 
     port = free_port()
     s = zenoh.open(make_config(None, [f"tcp/127.0.0.1:{port}"], None))
@@ -839,7 +858,7 @@ def test_polling_sleeps_once_the_bench_is_slow():
     """busy_poll bounds the spinning: against a bench that answers each command after 40 ms, a
     loop with busy_poll = 2 ms spends most of its wall time asleep (its thread's CPU time stays
     well below the wall time), and still runs every step."""
-    from controller_node.loop import Observation
+    from controller_node.core.loop import Observation
 
     key = new_session_key()
     fb = _FakeLockstepBench(key, lambda fb, cmd: threading.Timer(

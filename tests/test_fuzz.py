@@ -22,9 +22,9 @@ The oracles:
   in-process ``switch_bounds`` (W_x_to, W_u_to to the error sets for du_to), or a refusal with the
   request's id (``BAD_DIMENSIONS`` for m inputs, ``BAD_VALUE`` for a channel the gains refuse,
   ``INFEASIBLE``, ``TOO_LARGE`` for steps + 1 rows over the payload limit); a contract acknowledged
-  (with a fresh session key) or refused as unknown or ``CONFLICT``; a reset or report refused
-  ``FORBIDDEN`` without the tag of a session held for its controller id, ``CONFLICT`` while another
-  session's loop runs or for another session's loop id, else a ``PlantState`` at k = 0 tagged with
+  (with a fresh session key) or refused as ``UNKNOWN_CONTRACT`` or ``CONFLICT``; a reset or report
+  refused ``FORBIDDEN`` without the tag of a session held for its controller id, ``LOOP_RUNNING``
+  while another session's loop runs, ``CONFLICT`` for another session's loop id, else a ``PlantState`` at k = 0 tagged with
   the session's key, or a report with the counts the model has;
 * acceptances are judged exactly: the node keeps no reply, it checks the reply's ``issuer_tag``
   (``protocol.auth.issuer_tag`` under a secret of its process, over du_max, ts, W_x and W_u), so an
@@ -32,7 +32,7 @@ The oracles:
   requester: the model knows every one) with that reply's tag; ``contract_id`` is the controller's
   name for the contract (recorded, reported by ``contract/current``, checked against nothing). Any
   other acceptance (missing or wrong tag, a tag of another reply, one field changed by one ulp) is
-  ``BAD_VALUE`` "unknown contract id"; a genuine one is ``CONFLICT`` while its controller's loop
+  ``UNKNOWN_CONTRACT``; a genuine one is ``CONFLICT`` while its controller's loop
   runs, else acknowledged (a fresh session key; declined: no key and no session change). Every reply
   carries a tag, the same for the same four fields and another for others. However many requesters
   and replies came before (a crowd of ids one peer can make in a second, a flood of one requester),
@@ -75,23 +75,51 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
-from hypothesis import HealthCheck, Phase, given, settings, strategies as st
+from hypothesis import HealthCheck, Phase, given, settings
+from hypothesis import strategies as st
 
-from actuator_node.error_sets import error_sets
-from actuator_node.model import load_actuator
-from actuator_node.service import LOOP_IDLE_SECONDS, LOOPS_KEPT, SESSIONS_KEPT
-from actuator_node.switching import switch_bounds
-from casestudy.demo import free_port, start_actuator, stop
-from protocol import (
-    MESSAGE_TYPES, ActuatorDeclaration, BenchReport, Command, ContractAck, ContractAcceptance, ErrorCode,
-    ErrorReply, ErrorSetReply, ErrorSetRequest, Keys, LoopStart, PlantState, ProtocolError, SwitchBoundsReply,
-    SwitchBoundsRequest, content_hash, decode, encode,
+from actuator_node.core.error_sets import error_sets
+from actuator_node.core.errors import RequestError, RequestShapeError
+from actuator_node.core.switching import switch_bounds
+from actuator_node.files import load_actuator
+from actuator_node.node.bench_service import (
+    LOOP_IDLE_SECONDS,
+    LOOPS_KEPT,
+    SESSIONS_KEPT,
 )
+from casestudy.processes import free_port, start_actuator, stop
 from protocol.auth import command_tag, request_tag, state_tag, tag_ok
-from protocol.codec import MAX_PAYLOAD_BYTES
-from protocol.config import ConfigError
+from protocol.codec import (
+    MAX_PAYLOAD_BYTES,
+    ProtocolError,
+    content_hash,
+    decode,
+    encode,
+)
+from protocol.constants import (
+    DEFAULT_CONTROLLER_ID,
+    ID_PATTERN,
+    MAX_INDEX,
+    MAX_TEXT_LENGTH,
+)
+from protocol.keys import Keys
 from protocol.messages import (
-    DEFAULT_CONTROLLER_ID, ID_PATTERN, MAX_INDEX, MAX_SWITCH_STEPS, MAX_TEXT_LENGTH, ContractQuery,
+    MAX_SWITCH_STEPS,
+    MESSAGE_TYPES,
+    ActuatorDeclaration,
+    BenchReport,
+    Command,
+    ContractAcceptance,
+    ContractAck,
+    ContractQuery,
+    ErrorCode,
+    ErrorReply,
+    ErrorSetReply,
+    ErrorSetRequest,
+    LoopStart,
+    PlantState,
+    SwitchBoundsReply,
+    SwitchBoundsRequest,
 )
 
 from helpers import ACTUATOR, CASE, controller, genuine_state, wait_alive, zenoh_session
@@ -449,7 +477,7 @@ _SWITCH_CACHE: dict = {}
 
 
 def _switch_reference(req: SwitchBoundsRequest):
-    """The in-process ``switch_bounds`` for a decoded request with m inputs, or the ConfigError it
+    """The in-process ``switch_bounds`` for a decoded request with m inputs, or the RequestError it
     raises (an overflowing channel, an actuator too slow for ts); cached per request less its id."""
     key = (json.dumps(req.A_p), json.dumps(req.B_p), req.ts, tuple(req.du_from), tuple(req.du_to), req.steps)
     if key not in _SWITCH_CACHE:
@@ -457,7 +485,7 @@ def _switch_reference(req: SwitchBoundsRequest):
             with np.errstate(all="ignore"):
                 _SWITCH_CACHE[key] = switch_bounds(MODEL, np.array(req.A_p), np.array(req.B_p), req.ts,
                                                    np.array(req.du_from), np.array(req.du_to), req.steps)
-        except ConfigError as exc:
+        except RequestError as exc:
             _SWITCH_CACHE[key] = exc
     return _SWITCH_CACHE[key]
 
@@ -721,8 +749,8 @@ class NodeOracle:
             code = ErrorCode.BAD_DIMENSIONS
         else:
             ref = _switch_reference(msg)
-            if isinstance(ref, ConfigError):
-                code = ErrorCode.BAD_VALUE
+            if isinstance(ref, RequestError):
+                code = ErrorCode.BAD_DIMENSIONS if isinstance(ref, RequestShapeError) else ErrorCode.BAD_VALUE
             elif not all(np.all(np.isfinite(w)) for w in (ref.W_x, ref.W_u, ref.W_x_to, ref.W_u_to)):
                 code = ErrorCode.INFEASIBLE
             else:
@@ -753,7 +781,7 @@ class NodeOracle:
         # genuine iff it repeats the four fields of a reply this node sent (any, ever) and that reply's
         # issuer tag; the contract id is the controller's name for it, checked against nothing
         if self.tags.get(_terms(msg)) != msg.issuer_tag or msg.issuer_tag is None:
-            _refused(kind, value, ErrorCode.BAD_VALUE, where, "unknown contract id")
+            _refused(kind, value, ErrorCode.UNKNOWN_CONTRACT, where, "unknown contract id")
             return "contract unknown"
         old = self.sessions.get(msg.owner)
         if old is not None and old.loop is not None and old.loop.running():
@@ -787,14 +815,14 @@ class NodeOracle:
         if sess is None:
             _refused(kind, value, ErrorCode.FORBIDDEN, where)
             return "reset forbidden"
-        cur = self.current
-        if cur is not None and cur.running() and cur.sess is not sess:
-            _refused(kind, value, ErrorCode.CONFLICT, where)   # the bench runs another session's loop
-            return "reset conflict"
         known = self.loops.get(msg.loop_id)
         if known is not None and known.sess is not sess:
-            _refused(kind, value, ErrorCode.CONFLICT, where)   # another session's loop id
+            _refused(kind, value, ErrorCode.CONFLICT, where)   # another session's loop id: for good
             return "reset loop conflict"
+        cur = self.current
+        if cur is not None and cur.running() and cur.sess is not sess:
+            _refused(kind, value, ErrorCode.LOOP_RUNNING, where)   # the bench runs another session's loop
+            return "reset conflict"
         assert kind == "ok", f"{where}: {value}"
         st0 = decode(value, PlantState)
         assert (st0.loop_id, st0.k, st0.seq, st0.t, st0.x_p, st0.u_held, st0.realtime) == \

@@ -9,22 +9,29 @@ import itertools
 import numpy as np
 import pytest
 import scipy.sparse as sp
+from helpers import ACTUATOR, CASE, random_cs
 from scipy.optimize import linprog
 
-from actuator_node.error_sets import error_sets
-from actuator_node.model import load_actuator
-from controller_node.implicit import (
-    LiftedSet, TubeMPC, as_lifted, certify_implicit, implicit_rci, max_equilibrium,
+from actuator_node.core.error_sets import error_sets
+from actuator_node.files import load_actuator
+from controller_node.core.constraints import build_constraints
+from controller_node.core.model import Plant
+from controller_node.core.mpc.tube_mpc import TubeMPC
+from controller_node.core.rci.exact import maximal_rci
+from controller_node.core.rci.result import (
+    CERT_TOL,
+    BudgetExceeded,
+    NotCertified,
+    RCIBudget,
+    RCIError,
+    Unbounded,
 )
-from controller_node.invariance import (
-    CERT_TOL, BudgetExceeded, NotCertified, RCIBudget, RCIError, Unbounded, build_constraints,
-    maximal_rci,
-)
-from controller_node.invariance import max_equilibrium as explicit_max_equilibrium
-from controller_node.plant import Plant, load_case
-from controller_node.polytope import Polytope
-
-from helpers import ACTUATOR, CASE, random_cs
+from controller_node.core.rci.tube import implicit_rci
+from controller_node.core.rci.tube_certificate import Certificate, certify_implicit
+from controller_node.core.sets.lifted import LiftedSet, as_lifted
+from controller_node.core.sets.lp import box_one_lp, box_pairs
+from controller_node.core.sets.polytope import Polytope
+from controller_node.design.case import load_case
 
 case = load_case(CASE)
 act = load_actuator(ACTUATOR)
@@ -110,7 +117,7 @@ def test_vehicle_certified_and_inside_exact(du_deg):
     for x in boundary_points(res.C, 40, seed=int(du_deg * 10)):
         assert C_ex.contains(x, tol=1e-7)
     # the reachable yaw-rate equilibria: never more than the exact set, and here within 1 %
-    eq_im, eq_ex = max_equilibrium(res.C, E_DIR), explicit_max_equilibrium(C_ex, E_DIR)
+    eq_im, eq_ex = res.C.max_along(E_DIR), C_ex.max_along(E_DIR)
     assert eq_im <= eq_ex + 1e-9
     assert eq_im >= 0.99 * eq_ex
 
@@ -165,13 +172,13 @@ def test_certificate_detects_a_non_invariant_set():
 
 
 def test_not_certified_is_raised_when_the_certificate_fails(monkeypatch):
-    import controller_node.implicit as imp
+    import controller_node.core.rci.tube as tube
 
     cs, _ = vehicle(0.3)
-    bad = imp.Certificate(-1e-3, "forced", 0, 0, 0, 0.0)
-    monkeypatch.setattr(imp, "certify_implicit", lambda *a, **k: bad)
+    bad = Certificate(-1e-3, "forced", 0, 0, 0, 0.0)
+    monkeypatch.setattr(tube, "certify_implicit", lambda *a, **k: bad)
     with pytest.raises(NotCertified, match="margin"):
-        imp.implicit_rci(cs, case.Q, case.R, horizon=4, progress=False)
+        tube.implicit_rci(cs, case.Q, case.R, horizon=4, progress=False)
 
 
 # --- closed loop --------------------------------------------------------------------------------
@@ -197,7 +204,7 @@ def _closed_loop(cs, res, Q, R, steps, seed, N=None, ref=None):
 
 def test_closed_loop_vehicle_tracks_and_stays_in_C():
     cs, res = vehicle(0.5)
-    r_max = max_equilibrium(res.C, E_DIR)
+    r_max = res.C.max_along(E_DIR)
     refs = [0.0, 0.5 * r_max, 0.99 * r_max, -0.7 * r_max]
     _closed_loop(cs, res, case.Q, case.R, 80, seed=5, N=case.horizon,
                  ref=lambda k: refs[(k // 20) % 4] * E_DIR)
@@ -395,7 +402,7 @@ def test_fixed_horizon_and_monotone_growth():
 def test_chosen_horizon_is_as_large_as_a_longer_one(which):
     """The automatic N_t loses at most GROWTH_TOL of the width against N_t + 10 along random
     directions (not only the search's own test directions)."""
-    from controller_node.implicit import GROWTH_TOL, MAX_HORIZON
+    from controller_node.core.rci.tube_horizon import GROWTH_TOL, MAX_HORIZON
 
     if which == "vehicle":
         cs, res = vehicle(0.3)
@@ -442,8 +449,6 @@ def test_pruning_keeps_the_set(which):
 def test_certificate_box_bounds_are_bounds():
     """The bounds on |(x, z)| of the certificate (opposite rows without an LP; one LP) are at least
     the bounding box of the lifted polytope by LPs."""
-    import controller_node.implicit as imp
-
     for C in (vehicle(0.3)[1].C, rand(0, 4, 3, True)[3].C, rand(1, 2, 2, True)[3].C):
         A, b = C._A, C.b
         box = np.zeros(A.shape[1])
@@ -457,7 +462,7 @@ def test_certificate_box_bounds_are_bounds():
                         break
                 assert r.status == 0
                 box[k] = max(box[k], abs(r.x[k]))
-        for ymax in (imp._box_pairs(A, b), imp._box_one_lp(A, b)):
+        for ymax in (box_pairs(A, b), box_one_lp(A, b)):
             assert ymax is not None and np.all(ymax >= box - 1e-9)
 
 
@@ -471,7 +476,7 @@ def test_lifted_set_queries_agree_with_an_explicit_polytope():
     for d in rng.normal(size=(10, 3)):
         assert L.max_linear(d) == pytest.approx(float(C_ex.support(d)[0]), abs=1e-9)
         assert L.min_linear(d) == pytest.approx(-float(C_ex.support(-d)[0]), abs=1e-9)
-    assert max_equilibrium(L, E_DIR) == pytest.approx(explicit_max_equilibrium(C_ex, E_DIR), abs=1e-9)
+    assert L.max_along(E_DIR) == pytest.approx(C_ex.max_along(E_DIR), abs=1e-9)
     with pytest.raises(TypeError):
         as_lifted(np.eye(2))
 

@@ -6,18 +6,17 @@ from __future__ import annotations
 import msgpack
 import numpy as np
 import pytest
+from helpers import ROOT
 from scipy.linalg import expm
 
-from actuator_node.bench import Bench, PlantTruth, zoh
-from actuator_node.error_sets import error_sets
-from actuator_node.intersample import intersample_bounds, intersample_gains
-from actuator_node.model import load_actuator
-from actuator_node.port import LocalActuatorPort
-from controller_node.case import load_case
-from controller_node.negotiation import ErrorSetAnswer, NegotiationError, negotiate
-from protocol.config import ConfigError
-
-from helpers import ROOT
+from actuator_node.core.error_sets import error_sets
+from actuator_node.core.errors import RequestError
+from actuator_node.core.intersample import intersample_bounds, intersample_gains
+from actuator_node.core.port import LocalActuatorPort
+from actuator_node.files import load_actuator
+from actuator_node.sim.bench import Bench, PlantTruth, zoh
+from controller_node.core.negotiation import ErrorSetAnswer, NegotiationError, negotiate
+from controller_node.design.case import load_case
 
 CASES = {"vehicle_steering": "steering_actuator", "servo": "servo_actuator",
          "quadruple_tank": "quadruple_tank_actuator", "maglev": "maglev_actuator"}
@@ -100,7 +99,7 @@ def test_declared_bounds_cover_simulated_steps_between_samples(name):
 def test_bad_cells_are_refused_with_a_config_error():
     case, act = _load("vehicle_steering")
     for bad in (0, -1, 10_000, 2.5, True):
-        with pytest.raises(ConfigError, match="intersample"):
+        with pytest.raises(RequestError, match="intersample"):
             intersample_gains(act, case.plant.A, case.plant.B, case.ts, bad)
 
 
@@ -116,7 +115,7 @@ def test_intersample_design_holds_the_constraints_on_the_fine_grid(name, i):
     from casestudy.reproduce import run_design
 
     case, act = _load(name)
-    rec = run_design(case, act, case.du_max_list[i], "robust-intersample", substeps=40)
+    rec = run_design(case, act, case.du_max_list[i], "robust-intersample", substeps=40).to_json()
     assert rec["intersample_guarantee"] is True and rec["design"] == "robust-intersample"
     assert rec["certified"] and rec["violations"] == 0 and rec["infeasible_steps"] == 0
     assert rec["intersample_max_ratio"] <= 1.0, rec["intersample_max_ratio_by_quantity"]
@@ -128,7 +127,7 @@ def test_paper_design_records_say_no_intersample_guarantee():
     from casestudy.reproduce import run_design
 
     case, act = _load("vehicle_steering")
-    rec = run_design(case, act, case.du_max_list[0], "robust", substeps=10)
+    rec = run_design(case, act, case.du_max_list[0], "robust", substeps=10).to_json()
     assert rec["intersample_guarantee"] is False and "W_x_inter" not in rec
 
 
@@ -153,7 +152,7 @@ class _Port(LocalActuatorPort):
 ])
 def test_incomplete_or_lying_inter_sample_answers_are_refused(edit, match):
     case, act = _load("vehicle_steering")
-    from controller_node.design import model_for
+    from controller_node.design.build import model_for
 
     port = _Port(act, edit)
     decl = port.declare()
@@ -168,8 +167,10 @@ from helpers import actuator, ask, wait_alive, zenoh_session  # noqa: E402,F401 
 
 
 def test_intersample_bounds_over_zenoh_match_the_model_and_refuse_bad_requests(actuator):
-    from controller_node.remote import ZenohActuatorPort
-    from protocol import ErrorCode, ErrorSetReply, ErrorSetRequest, Keys, decode, encode
+    from controller_node.node.remote import ZenohActuatorPort
+    from protocol.codec import decode, encode
+    from protocol.keys import Keys
+    from protocol.messages import ErrorCode, ErrorSetReply, ErrorSetRequest
 
     case, act = _load("vehicle_steering")
     du = case.du_max_list[2]
@@ -221,7 +222,7 @@ def test_intersample_design_over_zenoh_two_processes(tmp_path):
     import subprocess
     import sys
 
-    from casestudy.demo import _env, free_port, start_actuator, stop
+    from casestudy.processes import free_port, node_env, start_actuator, stop
 
     case, act = ROOT / "cases" / "servo.toml", ROOT / "cases" / "servo_actuator.toml"
     port = free_port()
@@ -230,7 +231,7 @@ def test_intersample_design_over_zenoh_two_processes(tmp_path):
         r = subprocess.run([sys.executable, "-m", "controller_node", "run", "--plant", str(case), "--connect",
                             f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0", "--out", str(tmp_path),
                             "--id", "servo", "--designs", "robust-intersample", "--contract", "10"],
-                           env=_env(), capture_output=True, text=True, timeout=240)
+                           env=node_env(), capture_output=True, text=True, timeout=240)
     finally:
         assert stop(proc) == 0
     assert r.returncode == 0, r.stderr

@@ -10,22 +10,32 @@ import logging
 
 import numpy as np
 import pytest
+from helpers import ACTUATOR, CASE, random_cascade
 from scipy.optimize import linprog
 
-import controller_node.invariance as inv
-
-from actuator_node.bench import Bench, load_plant_truth
-from actuator_node.error_sets import error_sets
-from actuator_node.model import load_actuator
-from controller_node.constraints import Limits, constraint_set
-from controller_node.invariance import (
-    CERT_TOL, BudgetExceeded, NotCertified, NotConverged, RCIBudget, RCIError, Unbounded, admissible_inputs,
-    build_constraints, certify_rci, input_interval, max_equilibrium, maximal_rci, terminal_ingredients,
+import controller_node.core.rci.exact as exact
+import controller_node.core.rci.steps as inv
+from actuator_node.core.error_sets import error_sets
+from actuator_node.files import load_actuator
+from actuator_node.sim.bench import Bench, load_plant_truth
+from controller_node.core.constraints import Limits, build_constraints, constraint_set
+from controller_node.core.model import Plant
+from controller_node.core.mpc.terminal import terminal_ingredients
+from controller_node.core.rci.certificate import certify_rci
+from controller_node.core.rci.exact import maximal_rci
+from controller_node.core.rci.result import (
+    CERT_TOL,
+    BudgetExceeded,
+    NotCertified,
+    NotConverged,
+    RCIBudget,
+    RCIError,
+    Unbounded,
 )
-from controller_node.plant import Plant, load_case
-from controller_node.polytope import Box, Polytope, PolytopeError, eliminate
-
-from helpers import ACTUATOR, CASE, random_cascade
+from controller_node.core.rci.steps import admissible_inputs, input_interval
+from controller_node.core.sets.base import PolytopeError
+from controller_node.core.sets.polytope import Box, Polytope, eliminate
+from controller_node.design.case import load_case
 
 case = load_case(CASE)
 act = load_actuator(ACTUATOR)
@@ -137,9 +147,9 @@ def test_unbounded_constraints_rejected():
 
 def test_equilibria_shrink_as_du_max_grows():
     e = model.equilibrium(case.ref_index, 1.0)
-    eq = [max_equilibrium(design(d)[1].C, e) for d in (0.1, 0.2, 0.3, 0.4, 0.5)]
+    eq = [design(d)[1].C.max_along(e) for d in (0.1, 0.2, 0.3, 0.4, 0.5)]
     assert all(a > b for a, b in zip(eq, eq[1:]))
-    nominal = max_equilibrium(design(0.3, robust=False)[1].C, e)
+    nominal = (design(0.3, robust=False)[1].C).max_along(e)
     assert nominal > eq[0]
     # case-study.md: about 0.275 (0.1 deg) ... 0.245 (0.5 deg), 0.285 without error sets
     assert eq[0] == pytest.approx(0.275, rel=0.02)
@@ -263,7 +273,7 @@ def test_not_converged_raises():
 
 def test_not_certified_raises_instead_of_returning(monkeypatch):
     cs, _ = design(0.3)
-    monkeypatch.setattr(inv, "certify_rci", lambda cs, C, limits=None: -1e-3)
+    monkeypatch.setattr(exact, "certify_rci", lambda cs, C, limits=None: -1e-3)
     with pytest.raises(NotCertified, match="margin -0.001") as exc:
         maximal_rci(cs, progress=False)
     assert exc.value.code == "NOT_CERTIFIED"
@@ -272,7 +282,7 @@ def test_not_certified_raises_instead_of_returning(monkeypatch):
 def test_not_certified_when_the_iteration_saw_a_smaller_w(monkeypatch):
     """The real certificate catches a set computed for half the declared W_x."""
     cs, _ = design(0.3)
-    monkeypatch.setattr(inv, "_inflated", lambda box: Box(box.center, 0.5 * box.half))
+    monkeypatch.setattr(exact, "_inflated", lambda box: Box(box.center, 0.5 * box.half))
     with pytest.raises(NotCertified):
         maximal_rci(cs, progress=False)
 
@@ -294,7 +304,7 @@ def test_budget_exceeded_names_the_limit_and_the_numbers(budget, limit):
 
 def test_progress_lines_and_method(caplog):
     cs, _ = design(0.3)
-    with caplog.at_level(logging.DEBUG, logger="controller_node.invariance"):
+    with caplog.at_level(logging.DEBUG, logger="controller_node.core.rci.exact"):
         res = maximal_rci(cs, progress=True)
     msgs = [r.getMessage() for r in caplog.records]
     assert sum(m.startswith("RCI iteration") for m in msgs) == res.iterations
@@ -348,7 +358,7 @@ def test_scalar_max_min_matches_an_lp():
         alpha[:2] = [1.0, -1.0]                                # a Delta U box: the max is finite
         alpha[2:4] = alpha[4:6] if R > 6 else alpha[2:4]       # repeated slopes
         beta = rng.normal(size=(7, R))
-        t, d = inv._max_min_scalar(beta, alpha)
+        t, d = inv.max_min_scalar(beta, alpha)
         for v in range(beta.shape[0]):
             res = linprog([0.0, -1.0], A_ub=np.c_[alpha, np.ones(R)], b_ub=beta[v],
                           bounds=[(None, None)] * 2, method="highs")
@@ -369,7 +379,7 @@ def test_certificate_memory_is_chunked():
     hull = ConvexHull(pts * np.array([0.3, 0.3, 0.3, 0.5]))
     C = Polytope.from_halfspaces(hull.equations[:, :-1], -hull.equations[:, -1]).reduce()
     assert C.n_rows > 900
-    A_l, _ = inv._lift(cs, C, cs.W_x)
+    A_l, _ = inv.lift(cs, C, cs.W_x)
     a = A_l[:, cs.model.n]
     assert 8 * C.vertices().shape[0] * np.sum(a > 0) * np.sum(a < 0) > 300e6   # what the old one built
     tracemalloc.start()

@@ -4,7 +4,13 @@ import dataclasses
 
 import pytest
 
-from protocol.keys import DEFAULT_ACTUATOR_ID, DEFAULT_PREFIX, Keys, check_id, check_prefix
+from protocol.keys import (
+    DEFAULT_ACTUATOR_ID,
+    DEFAULT_PREFIX,
+    Keys,
+    check_id,
+    check_prefix,
+)
 
 
 def test_default_layout():

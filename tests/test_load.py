@@ -59,7 +59,7 @@ def session_spec(i: int) -> dict:
 
 def channel(case, spec):
     """The plant (A_p scaled), T_s and Delta U scale of one session, as its controller uses them."""
-    from controller_node.plant import Plant
+    from controller_node.core.model import Plant
 
     P = case.plant
     plant = Plant.from_matrices(P.A * spec["a_scale"], P.B, P.C, P.D)
@@ -73,8 +73,8 @@ class _Controller:
     """One controller session of a worker: its own Zenoh session, plant channel and actuator port."""
 
     def __init__(self, session, spec: dict, case):
-        from controller_node.remote import ZenohActuatorPort
-        from protocol import Keys
+        from controller_node.node.remote import ZenohActuatorPort
+        from protocol.keys import Keys
 
         self.spec, self.case = spec, case
         self.plant, self.ts = channel(case, spec)
@@ -84,7 +84,7 @@ class _Controller:
 
     def negotiate(self, out: dict) -> None:
         """Phase 1: U_a, then the 5 contracts, each Algorithm 1 + C + acceptance."""
-        from controller_node.negotiation import negotiate
+        from controller_node.core.negotiation import negotiate
 
         case = self.case
         d = self.port.declare()
@@ -126,8 +126,8 @@ def worker_main(argv) -> int:
     sys.path.insert(0, str(ROOT))
     import zenoh
 
-    from controller_node.plant import load_case
-    from protocol import Keys
+    from controller_node.design.case import load_case
+    from protocol.keys import Keys
     from protocol.session import make_config, wait_for_liveliness
 
     specs = json.loads(args.specs)
@@ -194,10 +194,10 @@ def _stderr(w: subprocess.Popen) -> str:
 
 
 def test_twenty_sessions_negotiate_at_once():
-    from actuator_node.error_sets import error_sets
-    from actuator_node.model import load_actuator
-    from casestudy.demo import _env, free_port, start_actuator, stop
-    from controller_node.plant import load_case
+    from actuator_node.core.error_sets import error_sets
+    from actuator_node.files import load_actuator
+    from casestudy.processes import free_port, node_env, start_actuator, stop
+    from controller_node.design.case import load_case
 
     case = load_case(CASE)
     act = load_actuator(ACTUATOR)
@@ -210,7 +210,7 @@ def test_twenty_sessions_negotiate_at_once():
             chunk = specs[p * SESSIONS_PER_PROCESS:(p + 1) * SESSIONS_PER_PROCESS]
             workers.append(subprocess.Popen(
                 [sys.executable, __file__, "--worker", "--port", str(port), "--specs", json.dumps(chunk)],
-                stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env()))
+                stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=node_env()))
         for w in workers:
             line = _readline(w, 60)
             assert line and json.loads(line)["ready"], f"worker did not get ready: {_stderr(w)}"
@@ -254,8 +254,8 @@ def test_twenty_sessions_negotiate_at_once():
         assert proc.poll() is None, "actuator-node died under load"
         import zenoh
 
-        from controller_node.remote import ZenohActuatorPort
-        from protocol import Keys
+        from controller_node.node.remote import ZenohActuatorPort
+        from protocol.keys import Keys
         from protocol.session import make_config, wait_for_liveliness
 
         s = zenoh.open(make_config(None, ["tcp/127.0.0.1:0"], [f"tcp/127.0.0.1:{port}"]))
@@ -286,11 +286,11 @@ def test_accept_survives_other_sessions_queries():
     """
     import zenoh
 
-    from casestudy.demo import free_port, start_actuator, stop
-    from controller_node.negotiation import negotiate
-    from controller_node.plant import load_case
-    from controller_node.remote import ZenohActuatorPort
-    from protocol import Keys
+    from casestudy.processes import free_port, start_actuator, stop
+    from controller_node.core.negotiation import negotiate
+    from controller_node.design.case import load_case
+    from controller_node.node.remote import ZenohActuatorPort
+    from protocol.keys import Keys
     from protocol.session import make_config, wait_for_liveliness
 
     case = load_case(CASE)

@@ -4,17 +4,17 @@ _Stepper.after) changes nothing the loop computes or books."""
 from __future__ import annotations
 
 import numpy as np
-
-from actuator_node.model import load_actuator
-from actuator_node.port import LocalActuatorPort
-from casestudy.reproduce import LocalBench
-from controller_node.loop import ControlLoop, _Stepper, drive
-from controller_node.monitor import ContractMonitor
-from controller_node.mpc import MPC
-from controller_node.negotiation import negotiate
-from controller_node.plant import load_case
-
 from helpers import ACTUATOR, CASE
+
+from actuator_node.core.port import LocalActuatorPort
+from actuator_node.files import load_actuator
+from casestudy.reproduce import LocalBench
+from controller_node.core.loop import ControlLoop, _Stepper, drive
+from controller_node.core.monitor import ContractMonitor
+from controller_node.core.mpc.mpc import MPC
+from controller_node.core.mpc.target import TargetCalculator
+from controller_node.core.negotiation import negotiate
+from controller_node.design.case import load_case
 
 
 def _design(du_index: int = 2):
@@ -25,7 +25,8 @@ def _design(du_index: int = 2):
     mpc = MPC(neg.constraints, neg.rci.C, case.Q, case.R, case.horizon)
 
     def loop():
-        return ControlLoop(mpc, model, case.reference, case.ref_index, neg.contract.u_lo, neg.contract.u_hi, case.ts)
+        target = TargetCalculator(model, neg.rci.C, case.references)
+        return ControlLoop(mpc, model, case.reference, target, neg.contract.u_lo, neg.contract.u_hi, case.ts)
 
     return case, model, neg, loop
 
@@ -56,7 +57,7 @@ def test_drive_with_after_books_what_the_plain_loop_books():
         loop, bench = make_loop(), LocalBench(case, actuator, 10)
         mon = ContractMonitor(model.sampled.A_m, model.sampled.B_m, neg.contract.W_x)
         if use_drive:
-            xs = drive(loop, bench, "drv", steps, monitor=mon)["x_p"]
+            xs = drive(loop, bench, "drv", steps, monitor=mon).x_p
         else:
             xs = _step_by_step(loop, bench, steps, mon)
         runs.append((xs, np.array([r.u for r in loop.records]), [r.target.tolist() for r in loop.records],
@@ -143,7 +144,7 @@ def test_the_wires_lists_step_the_loop_as_arrays_do():
 def test_clip_gives_numpys_floats():
     """loop._clip, on Python floats, gives what np.minimum(np.maximum(...)) gives, NaN and signed
     zeros included."""
-    from controller_node.loop import _clip
+    from controller_node.core.loop import _clip
 
     rng = np.random.default_rng(3)
     special = [0.0, -0.0, np.nan, np.inf, -np.inf, 1e-300, 0.5, -0.5, 2.0, -2.0]

@@ -1,4 +1,4 @@
-"""A CPU of its own for the lockstep loop's polling thread (controller_node.loop_core,
+"""A CPU of its own for the lockstep loop's polling thread (controller_node.node.loop_core,
 ZenohBench(loop_cpu=N), controller-node run --loop-cpu N)."""
 
 from __future__ import annotations
@@ -9,10 +9,9 @@ import sys
 import threading
 
 import pytest
-
-from controller_node.loop_core import LoopCore, checked_loop_cpu
-
 from helpers import ROOT
+
+from controller_node.node.loop_core import LoopCore, checked_loop_cpu
 
 CPUS = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
 needs_two = pytest.mark.skipif(len(CPUS) < 2 or not os.path.isdir("/proc/self/task"),
@@ -44,7 +43,7 @@ def test_checked_loop_cpu_takes_a_cpu_of_this_process_and_says_what_is_wrong():
 
 @needs_two
 def test_checked_loop_cpu_refuses_a_process_on_one_cpu():
-    code = ("import os; os.sched_setaffinity(0, {%d}); from controller_node.loop_core import checked_loop_cpu\n"
+    code = ("import os; os.sched_setaffinity(0, {%d}); from controller_node.node.loop_core import checked_loop_cpu\n"
             "try:\n    checked_loop_cpu(%d, 0.005)\nexcept ValueError as e:\n    print(e)" % (CPUS[0], CPUS[0]))
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert "may run on one CPU only" in out.stdout, out.stdout + out.stderr

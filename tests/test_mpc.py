@@ -5,18 +5,21 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers import ACTUATOR, CASE, random_stable
 from scipy.optimize import minimize
 
-import controller_node.mpc as mpc_mod
-from actuator_node.error_sets import error_sets
-from actuator_node.model import load_actuator
-from controller_node.constraints import Limits, constraint_set
-from controller_node.invariance import admissible_inputs, build_constraints, input_interval, maximal_rci
-from controller_node.mpc import MPC, SOLVERS, prune_rows
-from controller_node.plant import Plant, load_case
-from controller_node.polytope import Polytope
-
-from helpers import ACTUATOR, CASE, random_stable
+import controller_node.core.mpc.prune as mpc_mod
+from actuator_node.core.error_sets import error_sets
+from actuator_node.files import load_actuator
+from controller_node.core.constraints import Limits, build_constraints, constraint_set
+from controller_node.core.model import Plant
+from controller_node.core.mpc.mpc import MPC
+from controller_node.core.mpc.prune import prune_rows
+from controller_node.core.rci.exact import maximal_rci
+from controller_node.core.rci.steps import admissible_inputs, input_interval
+from controller_node.core.sets.polytope import Polytope
+from controller_node.core.solvers import QPSolver
+from controller_node.design.case import load_case
 
 case = load_case(CASE)
 act = load_actuator(ACTUATOR)
@@ -38,7 +41,7 @@ def points_in(P: Polytope, count: int, seed: int) -> list[np.ndarray]:
 def mpcs():
     """(pruned, unpruned) per solver."""
     return {s: (MPC(cs, C, case.Q, case.R, case.horizon, solver=s),
-                MPC(cs, C, case.Q, case.R, case.horizon, prune=False, solver=s)) for s in SOLVERS}
+                MPC(cs, C, case.Q, case.R, case.horizon, prune=False, solver=s)) for s in QPSolver}
 
 
 def test_daqp_is_the_default_and_bad_options_are_rejected(mpcs):
@@ -52,7 +55,7 @@ def test_daqp_is_the_default_and_bad_options_are_rejected(mpcs):
         MPC(cs, C, case.Q, case.R, case.horizon, prune_budget_s=0)
 
 
-@pytest.mark.parametrize("solver", SOLVERS)
+@pytest.mark.parametrize("solver", QPSolver)
 def test_pruning_removes_rows_and_keeps_solutions(mpcs, solver):
     pruned, full = mpcs[solver]
     assert pruned.rows < full.rows == full.rows_full == pruned.rows_full
@@ -78,7 +81,7 @@ def test_daqp_and_piqp_agree_on_the_first_move(mpcs):
         np.testing.assert_allclose(a.du, b.du, atol=1e-6)
 
 
-@pytest.mark.parametrize("solver", SOLVERS)
+@pytest.mark.parametrize("solver", QPSolver)
 def test_first_move_is_admissible_and_plan_respects_18d(mpcs, solver):
     mpc = mpcs[solver][0]
     L = admissible_inputs(cs, C)
@@ -92,7 +95,7 @@ def test_first_move_is_admissible_and_plan_respects_18d(mpcs, solver):
         xh = model.A @ xh + model.B @ res.plan[h]
 
 
-@pytest.mark.parametrize("solver", SOLVERS)
+@pytest.mark.parametrize("solver", QPSolver)
 def test_solution_is_optimal_against_an_independent_solver(mpcs, solver):
     """Compare with SLSQP on the same (unpruned) condensed problem."""
     mpc = mpcs[solver][1]
@@ -109,7 +112,7 @@ def test_solution_is_optimal_against_an_independent_solver(mpcs, solver):
     assert f(res.plan.ravel()) <= f(ref.x) + 1e-9 * max(1.0, abs(f(ref.x)))
 
 
-@pytest.mark.parametrize("solver", SOLVERS)
+@pytest.mark.parametrize("solver", QPSolver)
 def test_outside_C_uses_full_problem_and_reports_infeasible(mpcs, solver):
     mpc = mpcs[solver][0]
     far = np.array([0.0, 2.0, 0.0])     # a yaw rate no admissible step can hold
@@ -119,7 +122,7 @@ def test_outside_C_uses_full_problem_and_reports_infeasible(mpcs, solver):
     assert np.all(np.isnan(res.du)) and np.all(np.isnan(res.plan))
 
 
-@pytest.mark.parametrize("solver", SOLVERS)
+@pytest.mark.parametrize("solver", QPSolver)
 def test_a_failed_solve_does_not_spoil_the_next(solver):
     """The workspace is reused: after an infeasible solve the next one is still right."""
     used = MPC(cs, C, case.Q, case.R, case.horizon, prune=False, solver=solver)
@@ -153,23 +156,23 @@ def test_results_do_not_share_memory(mpcs):
 
 
 def test_the_loops_unchecked_solve_gives_solve_and_an_equilibrium_changed_in_place_is_seen(mpcs):
-    """MPC._solve_raw (ControlLoop.step's way in, which writes x_e only when it is another array)
+    """MPC.solve_raw (ControlLoop.step's way in, which writes x_e only when it is another array)
     gives solve's plan bit for bit; solve itself always takes x_e as it is now, also after
-    _solve_raw saw the same array with other numbers, and _solve_raw after it takes a new x_e."""
+    solve_raw saw the same array with other numbers, and solve_raw after it takes a new x_e."""
     mpc = mpcs["daqp"][0]
     x = C.vertices()[2] * 0.5
     xe = model.equilibrium(1, 0.1)
     ref = mpc.solve(x, xe.copy())
-    z, status, in_C = mpc._solve_raw(x, xe)
+    z, status, in_C = mpc.solve_raw(x, xe)
     assert z.tobytes() == ref.plan.ravel().tobytes() and status == ref.status and in_C == ref.in_C
     xe[:] = model.equilibrium(1, -0.1)               # the same array, other numbers
     want = mpc.solve(x, xe.copy()).plan
     assert mpc.solve(x, xe).plan.tobytes() == want.tobytes()
-    assert mpc._solve_raw(x, xe)[0].tobytes() == want.ravel().tobytes()
+    assert mpc.solve_raw(x, xe)[0].tobytes() == want.ravel().tobytes()
     with pytest.raises(ValueError, match="shape"):
-        mpc._solve_raw(x, np.zeros(2))
+        mpc.solve_raw(x, np.zeros(2))
     with pytest.raises(ValueError, match="NaN"):
-        mpc._solve_raw(x, np.full(3, np.nan))
+        mpc.solve_raw(x, np.full(3, np.nan))
 
 
 # budget -------------------------------------------------------------------------------------
@@ -236,7 +239,7 @@ def two_inputs():
     C2 = maximal_rci(cs2, progress=False).C
     assert not C2.is_empty()
     Q, R = np.ones(mdl.n), np.array([1.0, 2.0])
-    return mdl, cs2, C2, {(s, p): MPC(cs2, C2, Q, R, 8, prune=p, solver=s) for s in SOLVERS for p in (True, False)}
+    return mdl, cs2, C2, {(s, p): MPC(cs2, C2, Q, R, 8, prune=p, solver=s) for s in QPSolver for p in (True, False)}
 
 
 def test_two_inputs_solvers_and_pruning_agree(two_inputs):

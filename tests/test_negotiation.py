@@ -4,14 +4,17 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from actuator_node.model import load_actuator
-from casestudy.reproduce import LocalActuatorPort
-from controller_node.invariance import max_equilibrium
-from controller_node.negotiation import Declaration, ErrorSetAnswer, NegotiationError, negotiate
-from controller_node.plant import load_case
-
 from helpers import ACTUATOR, CASE
+
+from actuator_node.core.port import LocalActuatorPort
+from actuator_node.files import load_actuator
+from controller_node.core.negotiation import (
+    Declaration,
+    ErrorSetAnswer,
+    NegotiationError,
+    negotiate,
+)
+from controller_node.design.case import load_case
 
 case = load_case(CASE)
 model = case.plant.sampled(case.ts).incremental()
@@ -45,7 +48,7 @@ def test_equilibrium_requirement_and_bisection_finds_largest_du():
     res = negotiate(port(), model, case.y_max, case.u_max, [deg(2.0)], strategy="bisection",
                     equilibria=(1, -need, need), max_rounds=20, rel_tol=0.01)
     e = model.equilibrium(1, 1.0)
-    assert max_equilibrium(res.rci.C, e) >= need
+    assert res.rci.C.max_along(e) >= need
     du = res.contract.du_max[0]
     # 0.25 rad/s lies between the 0.4 and 0.5 degree contracts (0.254, 0.246)
     assert deg(0.4) <= du <= deg(0.5)

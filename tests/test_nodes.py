@@ -10,14 +10,19 @@ import sys
 import msgpack
 import numpy as np
 import pytest
-
-from casestudy.demo import _env, free_port, start_actuator, stop
-from protocol import (
-    Command, ErrorSetReply, ErrorSetRequest, Keys, LoopStart, PlantState, decode, encode,
-)
-from protocol.codec import MAX_PAYLOAD_BYTES
-
 from helpers import ACTUATOR, CASE, ask, wait_alive, zenoh_session
+
+from casestudy.processes import free_port, node_env, start_actuator, stop
+from protocol.codec import MAX_PAYLOAD_BYTES, decode, encode
+from protocol.keys import Keys
+from protocol.messages import (
+    Command,
+    ContractAcceptance,
+    ErrorSetReply,
+    ErrorSetRequest,
+    LoopStart,
+    PlantState,
+)
 
 KEYS = Keys()
 
@@ -89,9 +94,9 @@ def test_bad_payloads_on_every_queryable(node):
         for payload in (b"\x93\x01", pack({"kind": "loop_start"}), b""):
             kind, err = ask(s, key, payload)
             assert kind == "err" and err.code in ("BAD_ENCODING", "BAD_FIELDS", "UNKNOWN_KIND", "BAD_SCHEMA_VERSION"), (key, err)
-    kind, err = ask(s, KEYS.contract, encode(__import__("protocol").ContractAcceptance(
+    kind, err = ask(s, KEYS.contract, encode(ContractAcceptance(
         contract_id="f" * 64, du_max=[0.005], ts=0.3, W_x=[0.1, 0.1], W_u=[0.1], accepted=True)))
-    assert kind == "err" and err.code == "BAD_VALUE" and "unknown contract" in err.message
+    assert kind == "err" and err.code == "UNKNOWN_CONTRACT" and "unknown contract" in err.message
     assert proc.poll() is None
 
 
@@ -134,7 +139,7 @@ def test_controller_without_actuator_waits_then_exits_clearly(tmp_path):
     r = subprocess.run([sys.executable, "-m", "controller_node", "run", "--plant", str(CASE),
                         "--connect", f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0",
                         "--wait", "1.5", "--out", str(tmp_path)],
-                       env=_env(), capture_output=True, text=True, timeout=60)
+                       env=node_env(), capture_output=True, text=True, timeout=60)
     assert r.returncode == 3
     err = r.stderr.strip().splitlines()
     # a progress line says what it waits for; the last line is the one error line
@@ -149,7 +154,7 @@ def test_controller_run_over_zenoh_nominal(node, tmp_path):
     r = subprocess.run([sys.executable, "-m", "controller_node", "run", "--plant", str(CASE),
                         "--connect", f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0",
                         "--designs", "nominal", "--out", str(tmp_path)],
-                       env=_env(), capture_output=True, text=True, timeout=120)
+                       env=node_env(), capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     doc = json.loads((tmp_path / "summary.json").read_text())
     assert doc["transport"] == "zenoh"
@@ -171,7 +176,7 @@ def test_realtime_bench_runs_a_full_loop_on_the_wall_clock(tmp_path):
         r = subprocess.run([sys.executable, "-m", "controller_node", "run", "--plant", str(CASE),
                             "--connect", f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0",
                             "--designs", "robust", "--contract-deg", "0.5", "--out", str(tmp_path)],
-                           env=_env(), capture_output=True, text=True, timeout=120)
+                           env=node_env(), capture_output=True, text=True, timeout=120)
         wall = time.monotonic() - t0
     finally:
         assert stop(act) == 0

@@ -6,12 +6,11 @@ import tomllib
 
 import numpy as np
 import pytest
+from helpers import CASE
 from scipy.integrate import solve_ivp
 
-from controller_node.plant import load_case, load_plant
+from controller_node.design.case import load_case, load_plant
 from protocol.config import ConfigError
-
-from helpers import CASE
 
 
 def test_case_matrices_are_the_corrected_single_track_model():

@@ -1,4 +1,4 @@
-"""Property tests of the H-polytope algebra (controller_node/polytope.py).
+"""Property tests of the H-polytope algebra (controller_node/core/sets/polytope.py).
 
 Random bounded, full-dimensional polytopes in R^2..R^4 come in two kinds: a box cut by a few
 random halfspaces that keep its centre strictly inside, and the convex hull of random points
@@ -21,10 +21,15 @@ from hypothesis import strategies as st
 from scipy.optimize import linprog
 from scipy.spatial import ConvexHull, QhullError
 
-import controller_node.redundancy as pm  # the qhull and LP fallbacks
-from controller_node.polytope import (
-    ABS_TOL, Box, LimitExceeded, Polytope, PolytopeError, WorkLimits, eliminate, fourier_motzkin,
+import controller_node.core.sets.hull as pm  # the qhull and LP fallbacks
+from controller_node.core.sets.base import (
+    ABS_TOL,
+    LimitExceeded,
+    PolytopeError,
+    WorkLimits,
 )
+from controller_node.core.sets.hull import fourier_motzkin
+from controller_node.core.sets.polytope import Box, Polytope, eliminate
 
 PROPS = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 #: agreement of support functions computed two different ways (vertices vs LP, qhull vs hull)
@@ -618,7 +623,7 @@ def test_reduction_fallbacks_give_the_same_set(case, path):
         return real(A, b, c, options)
 
     used = []
-    fallback = {"joggled": "_facets_joggled", "chunked": "_facets_chunked", "lp": "_lp_reduce"}[path]
+    fallback = {"joggled": "_facets_joggled", "chunked": "_facets_chunked", "lp": "lp_reduce"}[path]
     spied = getattr(pm, fallback)
 
     def spy(*args, **kw):

@@ -19,14 +19,13 @@ import time
 import msgpack
 import numpy as np
 import pytest
+from helpers import ACTUATOR, CASE, ROOT, zenoh_session
 from scipy.linalg import expm
 
-from actuator_node.bench import Bench, load_plant_truth
-from actuator_node.model import load_actuator
-from casestudy.demo import _env, free_port, start_actuator, stop
-from protocol import Keys
-
-from helpers import ACTUATOR, CASE, ROOT, zenoh_session
+from actuator_node.files import load_actuator
+from actuator_node.sim.bench import Bench, load_plant_truth
+from casestudy.processes import free_port, node_env, start_actuator, stop
+from protocol.keys import Keys
 
 KEYS = Keys()
 
@@ -58,7 +57,7 @@ def recorded(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("privacy")
     tap_a, tap_c = tmp / "tap_actuator.jsonl", tmp / "tap_controller.jsonl"
     port = free_port()
-    act = start_actuator(port, ACTUATOR, CASE, env={**_env(), "CASCADE_WIRE_TAP": str(tap_a)})
+    act = start_actuator(port, ACTUATOR, CASE, env={**node_env(), "CASCADE_WIRE_TAP": str(tap_a)})
     observed: list[tuple[str, bytes]] = []
     obs = zenoh_session(port)
     sub = obs.declare_subscriber("**", lambda s: observed.append((str(s.key_expr), s.payload.to_bytes())))
@@ -66,7 +65,7 @@ def recorded(tmp_path_factory):
         r = subprocess.run([sys.executable, "-m", "controller_node", "run", "--plant", str(CASE),
                             "--connect", f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0",
                             "--out", str(tmp / "results")],
-                           env={**_env(), "CASCADE_WIRE_TAP": str(tap_c)}, capture_output=True, text=True, timeout=180)
+                           env={**node_env(), "CASCADE_WIRE_TAP": str(tap_c)}, capture_output=True, text=True, timeout=180)
         time.sleep(0.3)
     finally:
         sub.undeclare()
@@ -158,7 +157,8 @@ def test_the_leak_detector_detects_a_leak(recorded):
     _, taps, _ = recorded
     sec = secrets(taps)
     name = next(n for n in sec if " x_a1(" in n)
-    from protocol import PlantState, encode
+    from protocol.codec import encode
+    from protocol.messages import PlantState
 
     leaky = encode(PlantState(loop_id="x", seq=0, k=0, t=0.0, x_p=[0.1, sec[name]]))
     assert name in leaks([leaky], sec)
@@ -204,7 +204,7 @@ except ImportError:
     pass
 else:
     sys.exit("blocker failed")
-from controller_node.__main__ import main
+from controller_node.cli.main import main
 rc = main(sys.argv[1:])
 assert "actuator_node" not in sys.modules
 sys.exit(rc)
@@ -217,7 +217,7 @@ def test_controller_runs_with_actuator_node_not_importable(tmp_path):
     try:
         r = subprocess.run([sys.executable, "-c", BLOCK, "run", "--plant", str(CASE), "--connect",
                             f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0", "--designs", "nominal",
-                            "--out", str(tmp_path)], env=_env(), capture_output=True, text=True, timeout=120)
+                            "--out", str(tmp_path)], env=node_env(), capture_output=True, text=True, timeout=120)
     finally:
         assert stop(act) == 0
     assert r.returncode == 0, r.stderr

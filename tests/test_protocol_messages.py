@@ -6,15 +6,13 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
+from protocol.constants import MAX_INPUTS, MAX_STATES, PROTOCOL_VERSION
 from protocol.messages import (
-    MAX_INPUTS,
-    MAX_STATES,
     MESSAGE_TYPES,
-    PROTOCOL_VERSION,
     ActuatorDeclaration,
     Command,
-    ContractAck,
     ContractAcceptance,
+    ContractAck,
     ErrorCode,
     ErrorReply,
     ErrorSetReply,
@@ -348,22 +346,22 @@ def test_explicit_null_dc_gain_means_unit_gain():
 
 
 def test_service_declares_and_controller_decodes_the_dc_gain(monkeypatch):
-    """actuator_node.service builds the declaration from the model; controller_node.remote decodes
+    """actuator_node.node.service builds the declaration from the model; controller_node.node.remote decodes
     it into negotiation.Declaration (the Zenoh query replaced by encode/decode of the same bytes)."""
     from types import SimpleNamespace
 
-    from actuator_node.model import ActuatorModel
-    from actuator_node.service import ActuatorService
-    from controller_node import remote
-    from controller_node.negotiation import Declaration
-    from protocol import Keys
+    from actuator_node.core.model import ActuatorModel
+    from actuator_node.node.service import ActuatorService
+    from controller_node.core.negotiation import Declaration
+    from controller_node.node import remote
     from protocol.codec import decode, encode
+    from protocol.keys import Keys
 
     unit = ActuatorModel.from_matrices([[-4.0]], [[4.0]], [[1.0]], None, [0.0], [10.0])
     pump = ActuatorModel.from_matrices([[-4.0]], [[4.0]], [[2.5]], None, [0.0], [10.0], dc_gain=[2.5])
     keys = Keys("cascade", "pump")
     for model, want in ((unit, None), (pump, [2.5])):
-        from actuator_node.disclosure import Disclosure
+        from actuator_node.core.disclosure import Disclosure
 
         ns = SimpleNamespace(model=model, keys=keys, disclosure=Disclosure(),
                              _u_decl=(model.u_min.tolist(), model.u_max.tolist()))

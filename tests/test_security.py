@@ -37,17 +37,23 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 import tls_helpers as th
 
 zenoh = pytest.importorskip("zenoh")
 
 from helpers import CASE, ROOT, wait_alive  # noqa: E402
-from protocol import (  # noqa: E402
-    ActuatorDeclaration, ContractAcceptance, ErrorSetReply, ErrorSetRequest, Keys, LoopStart, decode, encode,
+
+from casestudy.processes import free_port  # noqa: E402
+from protocol.codec import decode, encode
+from protocol.keys import Keys
+from protocol.messages import (
+    ActuatorDeclaration,
+    ContractAcceptance,
+    ErrorSetReply,
+    ErrorSetRequest,
+    LoopStart,
 )
 from protocol.session import make_config  # noqa: E402
-from casestudy.demo import free_port  # noqa: E402
 
 KEYS = Keys()
 #: How long a query that should get nothing is given.
@@ -55,7 +61,7 @@ QUIET = 1.0
 
 
 def error_set_request() -> ErrorSetRequest:
-    from controller_node.plant import load_case
+    from controller_node.design.case import load_case
 
     case = load_case(CASE)
     return ErrorSetRequest(request_id=uuid.uuid4().hex, du_max=[float(np.deg2rad(0.3))], ts=case.ts,
@@ -129,7 +135,7 @@ def controller_config(pki, compose, tmp_path_factory):
 
 
 def _env():
-    from casestudy.demo import _env as demo_env
+    from casestudy.processes import node_env as demo_env
 
     return demo_env()
 
@@ -364,8 +370,8 @@ def test_access_control_config_allows_only_the_controller_on_every_actuator_key(
 
 
 def test_compose_tls_file_matches_the_configs_and_the_command_lines(compose):
-    from actuator_node.__main__ import build_parser as actuator_parser
-    from controller_node.__main__ import build_parser as controller_parser
+    from actuator_node.cli import build_parser as actuator_parser
+    from controller_node.cli.main import build_parser as controller_parser
 
     services = compose["services"]
     assert set(services) == {"actuator", "controller"}
@@ -446,9 +452,9 @@ def test_a_second_allowed_controller_cannot_swap_the_running_contract(pki, actua
     controller id (before contract sessions, such an acceptance made the bench reject 32 of 34 of
     the first controller's commands). Now each controller holds its own contract: the loop finishes
     with no breach, no rejected command and no violation."""
-    from controller_node.remote import RemoteError
-
     from helpers import ControllerSession
+
+    from controller_node.node.errors import RemoteError
 
     cmd = th.rehearse("controller", compose["services"]["controller"], pki / "ca", tmp_path)
     cmd += ["--connect", actuator.connect, "--designs", "robust", "--contract-deg", "0.5", "--wait", "10"]

@@ -11,16 +11,22 @@ import sys
 
 import numpy as np
 import pytest
-
-from casestudy.demo import _env, free_port, start_actuator, stop
-from controller_node.case import load_case
-from controller_node.polytope import Polytope
-from controller_node.selection import DEFAULT_WEIGHTS, Candidate, c_volume, match_declaration, rank
-from protocol import ActuatorDeclaration, ContractAck, Keys, decode, encode
-from protocol.messages import ContractQuery
-from protocol.config import ConfigError
-
 from helpers import ACTUATOR, CASE, ROOT, ask, controller, wait_alive, zenoh_session
+
+from casestudy.processes import free_port, node_env, start_actuator, stop
+from controller_node.core.sets.polytope import Polytope
+from controller_node.design.case import load_case
+from controller_node.design.metrics import c_volume
+from controller_node.node.selection import (
+    DEFAULT_WEIGHTS,
+    Candidate,
+    match_declaration,
+    rank,
+)
+from protocol.codec import decode, encode
+from protocol.config import ConfigError
+from protocol.keys import Keys
+from protocol.messages import ActuatorDeclaration, ContractAck, ContractQuery
 
 FAST = ROOT / "cases" / "suppliers" / "steering_fast.toml"
 SLOW = ROOT / "cases" / "suppliers" / "steering_slow.toml"
@@ -31,7 +37,7 @@ def select(out, ports, *extra, timeout=60):
            "--listen", "tcp/127.0.0.1:0", *extra]
     for p in ports:
         cmd += ["--connect", f"tcp/127.0.0.1:{p}"]
-    return subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(cmd, env=node_env(), capture_output=True, text=True, timeout=timeout)
 
 
 # --- pure functions -----------------------------------------------------------------------------

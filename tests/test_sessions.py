@@ -26,13 +26,23 @@ import time
 
 import numpy as np
 import pytest
+from helpers import (  # noqa: F401
+    CASE,
+    ROOT,
+    ControllerSession,
+    actuator,
+    ask,
+    controller,
+    wait_alive,
+    zenoh_session,
+)
 
 from casestudy.attack import rss_mb
-from casestudy.demo import _env, start_actuator, stop
-from protocol import ContractAcceptance, Keys, LoopStart, PlantState, content_hash, decode, encode
+from casestudy.processes import node_env, start_actuator, stop
 from protocol.auth import new_session_key, state_tag
-
-from helpers import CASE, ROOT, ControllerSession, actuator, ask, controller, wait_alive, zenoh_session  # noqa: F401
+from protocol.codec import content_hash, decode, encode
+from protocol.keys import Keys
+from protocol.messages import ContractAcceptance, LoopStart, PlantState
 
 KEYS = Keys()
 SLOW = ROOT / "tests" / "data" / "slow_actuator.toml"
@@ -65,7 +75,7 @@ def test_third_peer_cannot_swap_stall_or_trick_a_running_loop(actuator, tmp_path
         # 2. its own session is allowed (one contract per controller) but cannot take the bench
         me = ControllerSession(s, KEYS, "intruder", du_max=[0.3])
         kind, err = ask(s, KEYS.bench_reset, encode(me.loop_start("intruder-loop")))
-        assert kind == "err" and err.code == "CONFLICT" and loop_id in err.message
+        assert kind == "err" and err.code == "LOOP_RUNNING" and loop_id in err.message
         kind, err = ask(s, KEYS.bench_reset, encode(me.loop_start(loop_id)))   # the running loop's id
         assert kind == "err" and err.code == "CONFLICT"
         # 3. reset / report of the running loop claiming to be its controller, without its key
@@ -171,7 +181,7 @@ def test_a_stopped_subscriber_does_not_stall_the_realtime_bench(actuator, tmp_pa
             "'cascade/actuator/steering/bench/command')]\n"
             "print('ready', flush=True)\n"
             "time.sleep(3600)\n") % (str(ROOT), port)
-    peer = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, env=_env())
+    peer = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, env=node_env())
     try:
         assert peer.stdout.readline().strip() == "ready"
         time.sleep(0.5)
@@ -205,7 +215,7 @@ def test_flood_of_refusals_leaves_another_client_fast_and_memory_flat(actuator):
     rss0 = rss_mb(proc.pid)
     flood = subprocess.Popen([sys.executable, "-m", "casestudy.attack", "flood", "--connect", f"tcp/127.0.0.1:{port}",
                               "--kind", "refusals", "--threads", "12", "--seconds", "10"],
-                             stdout=subprocess.PIPE, text=True, env=_env(), cwd=str(ROOT))
+                             stdout=subprocess.PIPE, text=True, env=node_env(), cwd=str(ROOT))
     try:
         assert flood.stdout.readline().strip() == "flooding"
         time.sleep(1.0)
@@ -246,7 +256,7 @@ def test_busy_and_size_limits(actuator):
     assert kind == "ok" and data == b"\x01" * 1000
     # 64 concurrent distinct requests of one requester: at most 4 wait, the rest are BUSY at once
     from casestudy.attack import _vehicle_channel
-    from protocol import ErrorSetRequest
+    from protocol.messages import ErrorSetRequest
 
     A, B, ts = _vehicle_channel()
     results = []
@@ -305,8 +315,9 @@ def test_restart_with_another_model_does_not_resume_the_old_contract(actuator, t
 
 def test_controller_refuses_a_stored_contract_for_another_plant(tmp_path):
     """The controller's stored contract names the plant channel it was negotiated for."""
-    from controller_node.__main__ import _channel_fingerprint, _stored_contract_matches
-    from controller_node.case import load_case
+    from controller_node.design.case import load_case
+    from controller_node.node.resume import channel_fingerprint, stored_contract
+    from controller_node.node.substitution import ContractNotShared
     from protocol.contract_store import save_contract
 
     case = load_case(CASE)
@@ -317,11 +328,12 @@ def test_controller_refuses_a_stored_contract_for_another_plant(tmp_path):
         def current_contract(self):
             return "abc"
 
-    resumed, refusal = _stored_contract_matches(Port(), tmp_path, _channel_fingerprint(case))
-    assert resumed is None and "another model" in refusal and "remove it" in refusal
+    with pytest.raises(ContractNotShared) as exc:
+        stored_contract(Port(), tmp_path, channel_fingerprint(case))
+    assert "another model" in str(exc.value) and "remove it" in str(exc.value)
     assert not (tmp_path / ".contract.x.tmp").exists()
-    save_contract(tmp_path, "abc", {"x": 1}, _channel_fingerprint(case))
-    assert _stored_contract_matches(Port(), tmp_path, _channel_fingerprint(case)) == (("abc", {"x": 1}), None)
+    save_contract(tmp_path, "abc", {"x": 1}, channel_fingerprint(case))
+    assert stored_contract(Port(), tmp_path, channel_fingerprint(case)) == ("abc", {"x": 1})
 
 
 def test_acceptance_of_an_unknown_or_altered_reply_is_refused(actuator):
@@ -333,7 +345,7 @@ def test_acceptance_of_an_unknown_or_altered_reply_is_refused(actuator):
     acc = ContractAcceptance(contract_id=content_hash(rep), du_max=rep.du_max, ts=rep.ts,
                              W_x=[w * 0.5 for w in rep.W_x], W_u=rep.W_u, accepted=True, controller_id="a")
     kind, err = ask(s, KEYS.contract, encode(acc))               # smaller W_x than declared
-    assert kind == "err" and "unknown contract id" in err.message
+    assert kind == "err" and err.code == "UNKNOWN_CONTRACT" and "unknown contract id" in err.message
     s.close()
 
 
@@ -345,7 +357,7 @@ def test_no_refusal_quotes_a_number_derived_from_the_private_model(actuator):
     import re
 
     from casestudy.attack import _vehicle_channel
-    from protocol import ErrorSetRequest
+    from protocol.messages import ErrorSetRequest
 
     A, B, ts = _vehicle_channel()
     wn, zeta = 4.598, 0.4851

@@ -6,11 +6,11 @@ from __future__ import annotations
 import json
 
 import pytest
-
-from casestudy.reproduce import reproduce, resolve_case
-from controller_node.case import load_case
-
 from helpers import ROOT
+
+from casestudy.cases import resolve_case
+from casestudy.reproduce import reproduce
+from controller_node.design.case import load_case
 
 CASES = sorted(p.stem for p in (ROOT / "cases").glob("*.toml")
                if not p.stem.endswith("_actuator") and p.stem not in ("vehicle_steering",))

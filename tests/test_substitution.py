@@ -10,11 +10,10 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-
-from casestudy.demo import start_actuator, stop
-from controller_node.substitution import Basis, check_substitution, load_basis
-
 from helpers import CASE, ROOT, actuator, controller  # noqa: F401  (actuator: the fixture)
+
+from casestudy.processes import start_actuator, stop
+from controller_node.node.substitution import Basis, check_substitution, load_basis
 
 FAST = ROOT / "cases" / "suppliers" / "steering_fast.toml"
 SLOW = ROOT / "cases" / "suppliers" / "steering_slow.toml"

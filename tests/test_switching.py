@@ -1,4 +1,4 @@
-"""Error bounds through a switch between contracts (actuator_node.switching): valid and tight.
+"""Error bounds through a switch between contracts (actuator_node.core.switching): valid and tight.
 
 Checked against the bench, an exact simulation of the true cascade: a long run of steps at the
 old contract's bound, then steps at the new one's, with the worst-case signs of each component's
@@ -10,14 +10,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from actuator_node.model import load_actuator
-from actuator_node.switching import switch_bounds
-from controller_node.plant import load_case
-from protocol.config import ConfigError
-
 from helpers import ACTUATOR, CASE, random_actuator, random_plant
 from test_error_sets import _errors
+
+from actuator_node.core.errors import RequestError
+from actuator_node.core.switching import switch_bounds
+from actuator_node.files import load_actuator
+from controller_node.design.case import load_case
 
 
 def _impulse(act, A_p, B_p, ts, T):
@@ -88,7 +87,7 @@ def test_random_mimo_switch(seed):
 def test_bad_arguments():
     case = load_case(CASE)
     act = load_actuator(ACTUATOR)
-    with pytest.raises(ConfigError, match="steps"):
+    with pytest.raises(RequestError, match="steps"):
         switch_bounds(act, case.plant.A, case.plant.B, case.ts, [0.01], [0.005], -1)
-    with pytest.raises(ConfigError, match="du_max"):
+    with pytest.raises(RequestError, match="du_max"):
         switch_bounds(act, case.plant.A, case.plant.B, case.ts, [0.01], [0.0], 3)

@@ -1,4 +1,4 @@
-"""Switching between two agreed contracts during a loop (issue 9; controller_node.switch_loop).
+"""Switching between two agreed contracts during a loop (issue 9; controller_node.design.switching).
 
 * Without the transition bounds a switch can violate a true constraint: from a state of C_S (the
   far-reaching contract's own set) after a history of the fast contract's steps, steps that C_S
@@ -15,22 +15,27 @@ import dataclasses
 
 import numpy as np
 import pytest
-
-from actuator_node.bench import Bench, TruthMonitor, load_bench_case
-from actuator_node.error_sets import error_sets
-from actuator_node.model import load_actuator
-from actuator_node.port import LocalActuatorPort
-from actuator_node.switching import switch_bounds
-from casestudy.reproduce import LocalBench
-from controller_node.case import load_case
-from controller_node.constraints import constraint_set
-from controller_node.invariance import admissible_inputs, input_interval, maximal_rci
-from controller_node.loop import drive
-from controller_node.negotiation import NegotiationError
-from controller_node.switch_loop import SwitchingLoop, build_switching, run_switching, switching_case
-from controller_node.switching import transition_sets
-
 from helpers import ACTUATOR, CASE
+
+from actuator_node.core.error_sets import error_sets
+from actuator_node.core.port import LocalActuatorPort
+from actuator_node.core.switching import switch_bounds
+from actuator_node.files import load_actuator
+from actuator_node.sim.bench import Bench, TruthMonitor, load_bench_case
+from casestudy.reproduce import LocalBench
+from controller_node.core.constraints import constraint_set
+from controller_node.core.loop import drive
+from controller_node.core.negotiation import NegotiationError
+from controller_node.core.rci.exact import maximal_rci
+from controller_node.core.rci.steps import admissible_inputs, input_interval
+from controller_node.core.rci.transition import transition_sets
+from controller_node.design.case import load_case
+from controller_node.design.switching import (
+    SwitchingLoop,
+    build_switching,
+    run_switching,
+    switching_case,
+)
 
 BIG, SMALL = np.deg2rad([0.5]), np.deg2rad([0.1])
 
@@ -107,7 +112,7 @@ def _random_reference(case, rng, n: int):
 def test_random_reference_sequences_switch_with_zero_violations(vehicle, seed):
     case, act = vehicle
     c = _random_reference(case, np.random.default_rng(seed), 6)
-    from controller_node.monitor import ContractMonitor
+    from controller_node.core.monitor import ContractMonitor
 
     sd = build_switching(c, LocalActuatorPort(act), BIG, SMALL, progress=False)
     mdl = sd.fast.model.sampled
@@ -118,14 +123,14 @@ def test_random_reference_sequences_switch_with_zero_violations(vehicle, seed):
     truth = bench.truth()
     # every true one-step error within the bound of its step (W_F, W^(s) in a transition, W^(>=D))
     assert mon.breaches == 0 and mon.checks == c.steps, mon.summary()
-    assert truth["violations"] == 0 and truth["max_constraint_ratio"] <= 1 + 1e-9, truth
+    assert truth.violations == 0 and truth.max_constraint_ratio <= 1 + 1e-9, truth
     assert loop.infeasible_steps == 0
     assert loop.left_C_steps == 0, "a transition step found the true state outside its T_s (or C)"
     assert len(loop.modes) == c.steps
     # switches alternate and every transition to the slow contract ran its D steps or was left for F
     assert all(a["to"] != b["to"] for a, b in zip(loop.switches, loop.switches[1:]))
     print(f"\nseed {seed}: {len(loop.switches)} switches, {loop.transition_steps} transition steps, "
-          f"max ratio {truth['max_constraint_ratio']:.4f}, worst error / its bound {mon.worst_ratio:.3f}")
+          f"max ratio {truth.max_constraint_ratio:.4f}, worst error / its bound {mon.worst_ratio:.3f}")
 
 
 def test_random_sequences_exercise_both_directions(vehicle):
@@ -144,6 +149,7 @@ def test_switching_reaches_what_only_the_small_contract_reaches_and_faster(vehic
     case, act = vehicle
     bench = LocalBench(case, act, 20)
     rec, compared = run_switching(case, LocalActuatorPort(act), bench, lambda _: bench.truth(), "t", progress=False)
+    rec = rec.to_json()
     assert rec["design"] == "switching" and rec["violations"] == 0 and rec["infeasible_steps"] == 0
     assert [s["to"] for s in rec["switches"]][:2] == ["slow", "fast"]
     fast, slow = compared
@@ -186,9 +192,11 @@ from helpers import actuator, ask, controller, wait_alive, zenoh_session  # noqa
 
 
 def test_switch_bounds_over_zenoh_match_the_model_and_refuse_bad_requests(actuator, vehicle, tmp_path):
-    from controller_node.remote import RemoteError, ZenohActuatorPort
-    from protocol import ErrorCode, Keys, encode
-    from protocol.messages import MAX_SWITCH_STEPS, SwitchBoundsRequest
+    from controller_node.node.errors import RemoteError
+    from controller_node.node.remote import ZenohActuatorPort
+    from protocol.codec import encode
+    from protocol.keys import Keys
+    from protocol.messages import MAX_SWITCH_STEPS, ErrorCode, SwitchBoundsRequest
 
     case, act = vehicle
     menu = tmp_path / "menu.toml"
@@ -263,7 +271,7 @@ def test_switching_on_a_case_it_was_not_tuned_on(tmp_path):
     """The servo (a third-order plant, Delta U in N m per step) with a [switching] table of its own:
     the design builds, switches both ways, keeps every true constraint, and reaches the request that
     the fast contract alone cannot hold (its holdable maximum is 0.930 rad/s)."""
-    from casestudy.reproduce import resolve_case
+    from casestudy.cases import resolve_case
 
     case_path, act_path = resolve_case("servo", None)
     text = case_path.read_text() + ("\n[switching]\ndu_max = [[20.0], [5.0]]\nt = [0.0, 0.5, 8.0]\n"
@@ -273,6 +281,7 @@ def test_switching_on_a_case_it_was_not_tuned_on(tmp_path):
     case, act = load_case(p), load_actuator(act_path)
     bench = LocalBench(case, act, 10)
     rec, compared = run_switching(case, LocalActuatorPort(act), bench, lambda _: bench.truth(), "servo", progress=False)
+    rec = rec.to_json()
     assert rec["violations"] == 0 and rec["infeasible_steps"] == 0 and rec["steps_outside_C"] == 0
     assert [s["to"] for s in rec["switches"]] == ["slow", "fast"]
     fast, slow = compared

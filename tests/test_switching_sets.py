@@ -1,4 +1,4 @@
-"""Safe switching from a large to a small contract (controller_node.switching): the claim of its
+"""Safe switching from a large to a small contract (controller_node.core.rci.transition): the claim of its
 docstring, checked on the true cascade of the vehicle case.
 
 The bench (exact simulation of actuator and plant) runs 0.5 degree steps for a long while, then
@@ -15,22 +15,22 @@ switch near the boundary of C_j (issue 9).
 from __future__ import annotations
 
 import numpy as np
-
-from actuator_node.bench import Bench, TruthMonitor, load_bench_case
-from actuator_node.model import load_actuator
-from actuator_node.switching import switch_bounds
-from controller_node.case import load_case
-from controller_node.constraints import constraint_set
-from controller_node.invariance import _lift, input_interval, maximal_rci
-from controller_node.polytope import Box, Polytope
-from controller_node.switching import transition_sets
-
 from helpers import ACTUATOR, CASE
+
+from actuator_node.core.switching import switch_bounds
+from actuator_node.files import load_actuator
+from actuator_node.sim.bench import Bench, TruthMonitor, load_bench_case
+from controller_node.core.constraints import constraint_set
+from controller_node.core.rci.exact import maximal_rci
+from controller_node.core.rci.steps import input_interval, lift
+from controller_node.core.rci.transition import transition_sets
+from controller_node.core.sets.polytope import Box, Polytope
+from controller_node.design.case import load_case
 
 
 def _admissible(model, lim, du, W_x, W_u, T_next, x):
     cs = constraint_set(model, lim, du, W_x, W_u)
-    A, b = _lift(cs, T_next, Box.symmetric(W_x))
+    A, b = lift(cs, T_next, Box.symmetric(W_x))
     return input_interval(Polytope.from_halfspaces(A, b), x, model.A.shape[0])
 
 

@@ -5,18 +5,17 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers import ACTUATOR, CASE
 from scipy.optimize import minimize
 
-from actuator_node.error_sets import error_sets
-from actuator_node.model import load_actuator
-from controller_node.case import load_case
-from controller_node.constraints import Limits, constraint_set
-from controller_node.invariance import max_equilibrium, maximal_rci
-from controller_node.plant import Plant
-from controller_node.target import TargetCalculator, TargetError
+from actuator_node.core.error_sets import error_sets
+from actuator_node.files import load_actuator
+from controller_node.core.constraints import Limits, constraint_set
+from controller_node.core.model import Plant
+from controller_node.core.mpc.target import TargetCalculator, TargetError
+from controller_node.core.rci.exact import maximal_rci
+from controller_node.design.case import load_case
 from protocol.casefile import Signal
-
-from helpers import ACTUATOR, CASE
 
 
 def test_vehicle_target_is_the_landed_closed_form():
@@ -27,13 +26,13 @@ def test_vehicle_target_is_the_landed_closed_form():
     C = maximal_rci(constraint_set(model, case.limits(), du, e.W_x, e.W_u), progress=False).C
     tc = TargetCalculator(model, C, case.references)
     e_dir = model.equilibrium(case.ref_index, 1.0)
-    r_max = max_equilibrium(C, e_dir) * (1 - 1e-3)
+    r_max = C.max_along(e_dir) * (1 - 1e-3)
     for r in (0.0, 0.1, 0.3, -0.2, -0.5):
         t = tc(np.array([r]))
         np.testing.assert_allclose(t.x_e, np.clip(r, -r_max, r_max) * e_dir, rtol=1e-12, atol=1e-15)
         assert t.reachable == (abs(r) <= r_max)
     (lo, hi), = tc.reachable_ranges()
-    assert hi == pytest.approx(max_equilibrium(C, e_dir), rel=1e-12) and lo == pytest.approx(-hi, rel=1e-12)
+    assert hi == pytest.approx(C.max_along(e_dir), rel=1e-12) and lo == pytest.approx(-hi, rel=1e-12)
 
 
 def two_input_case():
@@ -114,7 +113,7 @@ def test_a_signal_no_equilibrium_moves_is_refused():
 
 def test_a_lifted_C_gives_the_same_ranges_and_targets():
     """The LP path (lifted C) agrees with the closed form; it once returned (-s_min, s_max)."""
-    from controller_node.implicit import as_lifted
+    from controller_node.core.sets.lifted import as_lifted
 
     case, act = load_case(CASE), load_actuator(ACTUATOR)
     model = case.plant.sampled(case.ts).incremental()

@@ -13,7 +13,6 @@ import urllib.request
 
 import numpy as np
 import pytest
-
 from helpers import CASE, actuator, controller  # noqa: F401  (actuator: fixture)
 
 CHROMIUM = "/usr/bin/chromium"
@@ -29,24 +28,24 @@ def _dump_dom(url: str, profile, budget_ms: int) -> subprocess.CompletedProcess:
 
 
 def _store(max_points=5):
-    from controller_node.case import load_case
-    from controller_node.view import ViewStore
+    from controller_node.cli.view import ViewStore
+    from controller_node.design.case import load_case
 
     return ViewStore(load_case(CASE), max_points=max_points)
 
 
 def test_store_json_is_strict_bounded_and_keeps_texts_as_data():
-    from controller_node.negotiation import Attempt
-    from controller_node.view import MAX_EVENTS, ViewStore
+    from controller_node.cli.view import MAX_EVENTS, ViewStore
+    from controller_node.core.negotiation import Attempt, Outcome
 
     st = _store(max_points=5)
     st.round_asked(np.array([0.01]))
     st.round_answered(np.array([0.1, float("nan")]), np.array([float("inf")]))
     st.round_done(Attempt(np.array([0.01]), np.array([0.1, 0.2]), np.array([0.0]), False, "C is empty", 0, 0.0,
-                          float("nan")))
+                          float("nan"), Outcome.EMPTY))
     st.round_asked(np.array([0.005]))
     st.round_done(Attempt(np.array([0.005]), np.array([0.05, 0.1]), np.array([0.01]), True, "C is non-empty", 14,
-                          0.0, float("nan")))
+                          0.0, float("nan"), Outcome.ACCEPTED))
     st.begin_loop("loop-1", 2, 1)
     for k in range(12):
         st.point(k, 0.3 * k, np.array([k, float("nan")]), np.array([0.0]), np.array([float("-inf")]))
@@ -68,7 +67,7 @@ def test_store_json_is_strict_bounded_and_keeps_texts_as_data():
     assert len(doc["events"]) <= MAX_EVENTS + 1
     assert doc["case"]["states"]["names"] == ["v_y", "yaw_rate"] and doc["case"]["states"]["units"] == ["m/s", "rad/s"]
     # the page never puts data into innerHTML
-    from controller_node.view import page
+    from controller_node.cli.view import page
 
     html = page().decode()
     assert ".innerHTML" not in html and "insertAdjacentHTML" not in html and "document.write" not in html
@@ -78,8 +77,8 @@ def test_store_json_is_strict_bounded_and_keeps_texts_as_data():
 
 
 def test_view_binds_to_loopback_only():
+    from controller_node.cli.view import parse_address, start_view
     from protocol.config import ConfigError
-    from controller_node.view import parse_address, start_view
 
     for bad in ("0.0.0.0:8765", "192.168.1.2:80", "example.org:1", "[::]:80"):
         with pytest.raises(ConfigError, match="127.0.0.1 only"):
@@ -193,7 +192,7 @@ def test_the_page_in_headless_chromium(view_run, tmp_path):
 
 
 def test_run_refuses_a_view_on_another_host(tmp_path, capsys):
-    from controller_node.__main__ import main
+    from controller_node.cli.main import main
 
     assert main(["run", "--plant", str(CASE), "--out", str(tmp_path), "--view", "0.0.0.0:8765",
                  "--wait", "0.1"]) == 2
@@ -203,17 +202,18 @@ def test_run_refuses_a_view_on_another_host(tmp_path, capsys):
 @needs_chromium
 def test_peer_and_case_texts_stay_text_in_the_browser(tmp_path):
     """A hostile event text (from a peer) and signal name (from a case file) are shown as text."""
-    from controller_node.view import start_view
+    from controller_node.cli.view import start_view
 
     st = _store()
     st._case["states"]["names"][0] = '<img src=x onerror="document.title=1">'
     st.begin_loop("loop-1", 2, 1)
     st.event('<b id="injected">bold</b>')
-    from controller_node.negotiation import Attempt
+    from controller_node.core.negotiation import Attempt, Outcome
 
     st.round_asked(np.array([0.01]))
     st.round_answered(np.array([0.1, 0.2]), np.array([0.0]))
-    st.round_done(Attempt(np.array([0.01]), np.array([0.1, 0.2]), np.array([0.0]), False, "C is empty", 0, 0.0, 0.0))
+    st.round_done(Attempt(np.array([0.01]), np.array([0.1, 0.2]), np.array([0.0]), False, "C is empty", 0, 0.0, 0.0,
+                          Outcome.EMPTY))
     st.round_asked(np.array([0.005]))           # a round in flight: asked, not answered yet
     v = start_view(st, "127.0.0.1:0")
     try:

@@ -10,7 +10,6 @@ import json
 import re
 
 
-
 class YamlSubsetError(ValueError):
     pass
 

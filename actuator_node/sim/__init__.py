@@ -1,0 +1,1 @@
+"""The bench: the true actuator-plant cascade (4), simulated exactly between sampling instants."""

@@ -1,0 +1,283 @@
+"""The numerical kernels of the set code, on arrays (A, b) of {x : A x <= b}: redundancy removal,
+Fourier-Motzkin elimination and the small LPs. :mod:`.polytope` wraps them in the set type.
+
+The tolerance policy is the one in :mod:`.base`. Redundancy removal is geometric
+(sets-notes.md): from a strictly interior point, ``scipy.spatial.HalfspaceIntersection`` keeps the
+rows that are facets (the vertices of the dual hull); it also tells whether the set is bounded and
+gives the vertices, which :func:`qhull_reduce` hands back with the interior point (a
+:class:`Reduced`), so that the polytope built from them needs no further LP or qhull call. Where
+qhull fails the fallbacks are, in order: qhull with ``Q14`` (merge pinched vertices, for
+"dupridge" / QH6271 "wide merge" errors), qhull with joggled input ``QJ`` whose kept rows are then
+verified against every row at the vertices, qhull on ``QHULL_CHUNK`` new rows at a time with the
+facets found so far (a row redundant among some rows is redundant in the whole set), and last an
+LP per row (:func:`lp_reduce`), bounded by ``WorkLimits.max_lp_rows`` with the clock checked
+before every LP: never an unbounded fallback.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from scipy.optimize import linprog
+from scipy.spatial import HalfspaceIntersection, QhullError
+
+from .base import ABS_TOL, EMPTY_TOL, NO_LIMITS, RADIUS_CAP, ZERO_TOL, LimitExceeded, PolytopeError, WorkLimits
+
+__all__ = ["Reduced", "fourier_motzkin", "prefilter", "chebyshev", "lp_max", "qhull_reduce", "lp_reduce",
+           "interval_reduce", "dedupe", "sorted_groups", "QHULL_CHUNK"]
+
+#: rows per qhull call when a large row set is reduced in chunks (the third fallback).
+QHULL_CHUNK = 20_000
+
+
+class Reduced(NamedTuple):
+    """A minimal H-representation from qhull: the facet rows, the vertices (none if unbounded),
+    whether the set is bounded, and a strictly interior point."""
+
+    A: np.ndarray
+    b: np.ndarray
+    V: np.ndarray
+    bounded: bool
+    point: np.ndarray
+
+
+def fourier_motzkin(A: np.ndarray, b: np.ndarray, j: int,
+                    limits: WorkLimits = NO_LIMITS) -> tuple[np.ndarray, np.ndarray]:
+    """Eliminate variable j from A x <= b: rows with a_j = 0 stay, each (positive, negative) pair
+    is combined so that x_j cancels. Returns the rows over the remaining variables.
+
+    The row count zeros + positives x negatives is checked against ``limits.max_rows`` and the
+    array size against ``limits.max_bytes`` before anything is built."""
+    a = A[:, j]
+    pos, neg = a > ZERO_TOL, a < -ZERO_TOL
+    zer = ~(pos | neg)
+    n_pos, n_neg, n_zer = int(pos.sum()), int(neg.sum()), int(zer.sum())
+    rows = n_zer + n_pos * n_neg
+    what = f"Fourier-Motzkin elimination ({n_pos} x {n_neg} row pairs + {n_zer} rows in R^{A.shape[1]})"
+    limits.check_rows(rows, what)
+    limits.check_bytes(rows * A.shape[1] * 8, what)
+    rest = np.delete(A, j, axis=1)
+    Ap, bp = rest[pos] / a[pos, None], b[pos] / a[pos]
+    An, bn = rest[neg] / -a[neg, None], b[neg] / -a[neg]
+    comb_A = (Ap[:, None, :] + An[None, :, :]).reshape(-1, rest.shape[1])
+    comb_b = (bp[:, None] + bn[None, :]).ravel()
+    return np.vstack([rest[zer], comb_A]), np.concatenate([b[zer], comb_b])
+
+
+def prefilter(A, b, k, lo, hi, V, limits: WorkLimits):
+    """Drop rows that cannot be facets of a set inside the outer set (box [lo, hi], and the hull of
+    V times the box of coordinates k.. when V is given): b_i > h_outer(a_i) + ABS_TOL."""
+    c, h = (lo + hi) / 2, (hi - lo) / 2
+    keep = b <= A @ c + np.abs(A) @ h + ABS_TOL
+    if V is not None and V.shape[0] and np.any(keep):
+        idx = np.flatnonzero(keep)
+        step = limits.chunk(8 * (V.shape[0] + A.shape[1]))
+        for s0 in range(0, idx.size, step):
+            limits.check_time(f"pre-filter of {idx.size} rows at {V.shape[0]} vertices")
+            rows = idx[s0:s0 + step]
+            Ar = A[rows]
+            hv = np.max(Ar[:, :k] @ V.T, axis=1) + Ar[:, k:] @ c[k:] + np.abs(Ar[:, k:]) @ h[k:]
+            keep[rows] = b[rows] <= hv + ABS_TOL
+    return A[keep], b[keep]
+
+
+def chebyshev(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, float]:
+    """Chebyshev centre by LP (rows assumed unit norm): max r s.t. A c + r <= b."""
+    n = A.shape[1]
+    if A.shape[0] == 0:
+        return np.zeros(n), np.inf
+    # HiGHS' default chooses the method itself; on a numerically hard, near-degenerate LP it can
+    # end with an unknown status, so the simplex and interior-point variants are tried in turn.
+    for method in ("highs", "highs-ds", "highs-ipm"):
+        res = linprog(
+            np.r_[np.zeros(n), -1.0],
+            A_ub=np.hstack([A, np.ones((A.shape[0], 1))]),
+            b_ub=b,
+            bounds=[(None, None)] * n + [(None, RADIUS_CAP)],
+            method=method,
+        )
+        if res.status == 2:
+            return np.zeros(n), -np.inf
+        if res.status == 0:
+            return res.x[:n], float(res.x[n])
+    raise PolytopeError(f"Chebyshev LP failed: {res.message}")
+
+
+def lp_max(A: np.ndarray, b: np.ndarray, d: np.ndarray) -> float:
+    res = linprog(-d, A_ub=A, b_ub=b, bounds=[(None, None)] * A.shape[1], method="highs")
+    if res.status == 3:
+        return np.inf
+    if res.status == 2:
+        return -np.inf
+    if res.status != 0:
+        raise PolytopeError(f"support LP failed: {res.message}")
+    return float(-res.fun)
+
+
+def _qhull_facets(A: np.ndarray, b: np.ndarray, c: np.ndarray, options: str | None):
+    """(kept row indices, vertices, bounded) from one qhull run; raises QhullError / ValueError."""
+    with np.errstate(divide="ignore", invalid="ignore"):  # unbounded: points at infinity, unused
+        hs = HalfspaceIntersection(np.hstack([A, -b[:, None]]), c, qhull_options=options)
+    keep = np.unique(np.concatenate([np.asarray(f) for f in hs.dual_facets]))
+    bounded = bool(np.all(hs.dual_equations[:, -1] < 0))
+    return keep, (_canonical(hs.intersections) if bounded else np.zeros((0, A.shape[1]))), bounded
+
+
+def _canonical(V: np.ndarray) -> np.ndarray:
+    """Vertices without qhull's repeats (a degenerate vertex comes once per simplicial facet) and in
+    lexicographic order, so that a set's vertices do not depend on how it was computed."""
+    if V.shape[0] <= 1:
+        return V
+    s = max(1.0, float(np.max(np.abs(V))))
+    order, new = sorted_groups(np.round(V / s, 10))
+    return V[order[new]]
+
+
+def _violated(A: np.ndarray, b: np.ndarray, V: np.ndarray, limits: WorkLimits) -> np.ndarray:
+    """Indices of rows that some vertex violates by more than ABS_TOL (box pre-test, in chunks)."""
+    lo, hi = V.min(axis=0), V.max(axis=0)
+    c, h = (lo + hi) / 2, (hi - lo) / 2
+    cand = np.flatnonzero(A @ c + np.abs(A) @ h > b + ABS_TOL)
+    out = [np.zeros(0, int)]
+    step = limits.chunk(8 * V.shape[0])
+    for s0 in range(0, cand.size, step):
+        rows = cand[s0:s0 + step]
+        out.append(rows[np.max(A[rows] @ V.T, axis=1) > b[rows] + ABS_TOL])
+    return np.concatenate(out)
+
+
+def _facets_plain(A, b, c, limits: WorkLimits):
+    """qhull with its default options, then with Q14 (merge pinched vertices); None if both fail."""
+    for opts in (None, ("Qx Q14" if A.shape[1] > 4 else "Q14")):
+        try:
+            return _qhull_facets(A, b, c, opts)
+        except (QhullError, ValueError):
+            limits.check_time(f"qhull on {A.shape[0]} rows in R^{A.shape[1]}")
+    return None
+
+
+def _facets_joggled(A, b, c, limits: WorkLimits):
+    """qhull on joggled input (QJ), verified: the kept rows describe the whole set iff their
+    vertices satisfy every row; violated rows are added back (three rounds at most)."""
+    try:
+        keep, _, bounded = _qhull_facets(A, b, c, "QJ")
+    except (QhullError, ValueError):
+        return None
+    if not bounded:
+        return None  # nothing to verify against
+    for _ in range(3):
+        limits.check_time(f"verifying a joggled qhull reduction of {A.shape[0]} rows in R^{A.shape[1]}")
+        res = _facets_plain(A[keep], b[keep], c, limits)
+        if res is None or not res[2]:
+            return None
+        sub, V, bounded = res
+        keep = keep[sub]
+        bad = _violated(A, b, V, limits)
+        if bad.size == 0:
+            return keep, V, bounded
+        keep = np.union1d(keep, bad)
+    return None
+
+
+def _facets_chunked(A, b, c, limits: WorkLimits):
+    """Reduce incrementally, QHULL_CHUNK new rows at a time together with the facets found so far
+    (a row redundant among a subset of the rows is redundant in the whole set)."""
+    keep, res = np.zeros(0, int), None
+    for s0 in range(0, A.shape[0], QHULL_CHUNK):
+        limits.check_time(f"qhull on chunks of {QHULL_CHUNK} of {A.shape[0]} rows in R^{A.shape[1]}")
+        cand = np.concatenate([keep, np.arange(s0, min(s0 + QHULL_CHUNK, A.shape[0]))])
+        res = _facets_plain(A[cand], b[cand], c, limits)
+        keep = cand if res is None else cand[res[0]]   # unreduced rows are carried to the next step
+    if res is None:
+        return None
+    return keep, res[1], res[2]
+
+
+def qhull_reduce(A: np.ndarray, b: np.ndarray, cheb, limits: WorkLimits = NO_LIMITS) -> Reduced | None:
+    """Facet rows, vertices and boundedness from qhull's halfspace intersection, with the fallbacks
+    of the module docstring (all but the LP), from the strictly interior point of ``cheb`` =
+    (point, slack). None where qhull cannot run."""
+    c, r = cheb
+    n = A.shape[1]
+    if r <= EMPTY_TOL or n < 2 or A.shape[0] <= n:
+        if n == 1 and r > EMPTY_TOL:
+            return interval_reduce(A, b)
+        return None
+    c = np.asarray(c, float)
+    # qhull holds the dual points and its facets: a few times the input
+    limits.check_bytes(A.shape[0] * (n + 1) * 8 * 4, f"qhull on {A.shape[0]} rows in R^{n}")
+    res = _facets_plain(A, b, c, limits) or _facets_joggled(A, b, c, limits)
+    if res is None and A.shape[0] > QHULL_CHUNK:
+        res = _facets_chunked(A, b, c, limits)
+    if res is None:
+        return None
+    keep, V, bounded = res
+    return Reduced(A[keep].copy(), b[keep].copy(), V, bounded, c)
+
+
+def interval_reduce(A: np.ndarray, b: np.ndarray) -> Reduced:
+    """The one-dimensional case: at most two rows, the end points as vertices (kept, as qhull's)."""
+    a = A[:, 0]
+    hi = np.min(b[a > 0] / a[a > 0]) if np.any(a > 0) else np.inf
+    lw = np.max(b[a < 0] / a[a < 0]) if np.any(a < 0) else -np.inf
+    rows, bs = [], []
+    if np.isfinite(hi):
+        rows.append(1.0), bs.append(hi)
+    if np.isfinite(lw):
+        rows.append(-1.0), bs.append(-lw)
+    bounded = bool(np.isfinite(hi) and np.isfinite(lw))
+    V = np.array([[lw], [hi]]) if bounded else np.zeros((0, 1))
+    inner = np.array([(lw + hi) / 2 if bounded else (hi - 1.0 if np.isfinite(hi) else lw + 1.0)])
+    return Reduced(np.array(rows).reshape(-1, 1), np.array(bs, float), V, bounded, inner)
+
+
+def lp_reduce(A: np.ndarray, b: np.ndarray, limits: WorkLimits = NO_LIMITS) -> tuple[np.ndarray, np.ndarray]:
+    """Last fallback: row i is redundant if max a_i'x over the other rows (and b_i + 1) is <= b_i.
+
+    Bounded: rows outside the bounding box (2 n LPs) are dropped first, at most
+    ``limits.max_lp_rows`` rows are taken, and the clock is checked before every LP."""
+    n = A.shape[1]
+    what = f"LP-per-row redundancy removal of {A.shape[0]} rows in R^{n} (qhull failed)"
+    if A.shape[0] > 4 * n:
+        limits.check_time(what)
+        hi = np.array([lp_max(A, b, e) for e in np.eye(n)])
+        lo = -np.array([lp_max(A, b, -e) for e in np.eye(n)])
+        if np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)):
+            c, h = (lo + hi) / 2, (hi - lo) / 2
+            inside = b <= A @ c + np.abs(A) @ h + ABS_TOL
+            A, b = A[inside], b[inside]
+    if A.shape[0] > limits.max_lp_rows:
+        raise LimitExceeded("max_lp_rows", A.shape[0], limits.max_lp_rows, what)
+    keep = np.ones(A.shape[0], bool)
+    for i in range(A.shape[0]):
+        limits.check_time(what)
+        keep[i] = False
+        idx = np.flatnonzero(keep)
+        Ai = np.vstack([A[idx], A[i]])
+        bi = np.concatenate([b[idx], [b[i] + 1.0]])
+        if lp_max(Ai, bi, A[i]) > b[i] + ABS_TOL:
+            keep[i] = True
+    return A[keep].copy(), b[keep].copy()
+
+
+def dedupe(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Merge rows whose normalised normals agree within DUP_TOL, keeping the smallest b (rows come
+    out in lexicographic order of their rounded normals)."""
+    if A.shape[0] <= 1:
+        return A.copy(), b.copy()
+    order, new = sorted_groups(np.round(A, 10))  # DUP_TOL = 1e-10
+    group = np.cumsum(new) - 1
+    nb = np.full(group[-1] + 1, np.inf)
+    np.minimum.at(nb, group, b[order])
+    return A[order[new]], nb
+
+
+def sorted_groups(key: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Stable lexicographic order of the rows of ``key`` and a mask of the first row of each group
+    of equal rows (in that order): np.unique(axis=0) without its overhead on small arrays."""
+    order = np.lexsort(key.T[::-1])
+    ks = key[order]
+    new = np.ones(key.shape[0], bool)
+    new[1:] = np.any(ks[1:] != ks[:-1], axis=1)
+    return order, new
