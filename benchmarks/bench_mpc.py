@@ -122,7 +122,7 @@ def bench_steps(steps: int) -> None:
     print(f"  {'solver':<15} {'rows':>5} {'median':>9} {'p99':>9} {'median/target':>14}")
     for (s, p) in configs:
         med, p99 = statistics.median(ts[s, p]) * 1e6, float(np.percentile(ts[s, p], 99)) * 1e6
-        label = f"{s}{' (default)' if s == QPSolver[0] else ''}"
+        label = f"{s}{' (default)' if s is QPSolver.DAQP else ''}"
         print(f"  {label:<15} {mpcs[s, p].rows:5d} {med:7.1f}us {p99:7.1f}us {med / TARGET_US:13.2f}x"
               f"   {'pruned' if p else 'unpruned'}")
     for p in (True, False):
