@@ -52,7 +52,7 @@ def _case_job(case_path: str, act_path: str, index: int, q):
     try:
         model, neg = negotiate_design(case, port, du, "robust", progress=False)
         t1 = time.perf_counter()
-        d = build_controller(case, model, neg, "robust")
+        build_controller(case, model, neg, "robust")
         t2 = time.perf_counter()
         outcome = f"certified ({neg.rci.method}, {neg.rci.C.n_rows} rows)"
         parts = (t1 - t0, neg.rci.seconds, t2 - t1)

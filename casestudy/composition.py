@@ -22,9 +22,10 @@ __all__ = ["start_composite", "run_demo"]
 
 
 def start_composite(case_path, env: dict, ports: dict[str, int], bench_port: int, extra=(),
-                    bench_extra=()) -> tuple[list[subprocess.Popen], list[str]]:
+                    bench_extra=(), state_dir=None) -> tuple[list[subprocess.Popen], list[str]]:
     """One ``actuator-node serve`` per supplier (on ``ports[id]``) and the ``actuator-node bench``
-    (on ``bench_port``, connected to every supplier: it asks them about contracts). Returns the
+    (on ``bench_port``, connected to every supplier: it asks them about contracts). With
+    ``state_dir`` each supplier keeps its contracts in ``state_dir/<its id>``. Returns the
     processes (stop them all) and the endpoints a controller connects to."""
     comp = composition_of(case_path)
     files = supplier_files(case_path, comp)
@@ -33,8 +34,9 @@ def start_composite(case_path, env: dict, ports: dict[str, int], bench_port: int
     try:
         for s in comp.suppliers:
             ep = f"tcp/127.0.0.1:{ports[s.id]}"
+            own = [] if state_dir is None else ["--state-dir", str(Path(state_dir) / s.id)]
             procs.append(start_node([sys.executable, "-m", "actuator_node", "serve", "--actuator", str(files[s.id]),
-                                     "--id", s.id, "--listen", ep, "--log-level", "WARNING", *extra], env,
+                                     "--id", s.id, "--listen", ep, "--log-level", "WARNING", *own, *extra], env,
                                     name=f"actuator-node serve --id {s.id}"))
             eps.append(ep)
         bench = [sys.executable, "-m", "actuator_node", "bench", "--bench-case", str(case_path),

@@ -19,7 +19,9 @@ from helpers import ACTUATOR, CASE, ROOT, actuator, controller  # noqa: F401 (ac
 
 from actuator_node.core.port import LocalActuatorPort
 from actuator_node.files import load_actuator
-from casestudy.processes import node_env
+from casestudy.cases import composition_of, supplier_files
+from casestudy.composition import start_composite
+from casestudy.processes import free_port, node_env, start_node, stop
 from controller_node.design.build import negotiate_design
 from controller_node.design.case import load_case
 from controller_node.design.kinds import DesignKind
@@ -27,6 +29,7 @@ from controller_node.design.resume import StoredTerms, StoredTermsPort, resume_d
 from controller_node.core.negotiation import NegotiationError
 
 ONE_CONTRACT = [k for k in DesignKind if k.one_contract]
+TWO_VENDORS = ROOT / "cases" / "quadruple_tank_two_vendors.toml"
 
 
 def _terms(neg, method=True) -> StoredTerms:
@@ -114,15 +117,104 @@ def test_every_design_kind_resumes_from_state_dir_over_zenoh(actuator, tmp_path)
     assert proc.poll() is None
 
 
-@pytest.mark.parametrize("plant, designs, why", [
-    (CASE, "switching", "--designs switching: holds two contracts"),
-    (ROOT / "cases" / "quadruple_tank_two_vendors.toml", "robust", "--state-dir: not supported for a composite case"),
+@pytest.mark.parametrize("plant, extra, why", [
+    (CASE, ("--designs", "switching"), "--designs switching: holds two contracts"),
+    (TWO_VENDORS, ("--designs", "robust", "--substitution", "check"),
+     "--substitution check: not supported for a composite case"),
 ])
-def test_state_dir_is_refused_where_a_design_holds_several_contracts(tmp_path, plant, designs, why):
-    """The switching design (two contracts of one actuator) and a composite case (one per
-    supplier) cannot be stored as one contract: refused with one line and status 2, before any
-    session opens."""
-    r = subprocess.run([sys.executable, "-m", "controller_node", "run", "--plant", str(plant), "--designs", designs,
+def test_state_dir_is_refused_where_a_design_holds_several_contracts(tmp_path, plant, extra, why):
+    """The switching design (two contracts of one actuator) cannot be stored as one contract, and
+    a composite case's suppliers cannot be substituted: refused with one line and status 2,
+    before any session opens."""
+    r = subprocess.run([sys.executable, "-m", "controller_node", "run", "--plant", str(plant), *extra,
                         "--state-dir", str(tmp_path / "s"), "--wait", "1", "--out", str(tmp_path / "o")],
                        env=node_env(), capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and why in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+# --- a composite case: one contract per supplier -------------------------------------------------
+
+def _support(rci: dict, directions: np.ndarray) -> np.ndarray:
+    """max d'x over C = {x : exists z, A_x x + A_z z <= b} for each row d (an LP each, HiGHS): an
+    oracle independent of the controller's own set code, to compare two row sets as sets."""
+    from scipy.optimize import linprog
+
+    A_x, b = np.asarray(rci["A_x"], float), np.asarray(rci["b"], float)
+    A_z = np.asarray(rci.get("A_z") or np.zeros((len(b), 0)), float).reshape(len(b), -1)
+    A = np.hstack([A_x, A_z])
+    out = []
+    for d in directions:
+        c = -np.concatenate([d, np.zeros(A_z.shape[1])])
+        r = linprog(c, A_ub=A, b_ub=b, bounds=(None, None), method="highs")
+        assert r.status == 0, r.message
+        out.append(-r.fun)
+    return np.array(out)
+
+
+def _composite_run(eps, out, state, *extra, status=0, design="robust") -> tuple[dict | None, str]:
+    cmd = [sys.executable, "-m", "controller_node", "run", "--plant", str(TWO_VENDORS), "--designs", design,
+           "--contract", "0.5", "0.5", "--listen", "tcp/127.0.0.1:0", "--out", str(out), "--wait", "20",
+           "--state-dir", str(state), *extra]
+    for ep in eps:
+        cmd += ["--connect", ep]
+    r = subprocess.run(cmd, env=node_env(), capture_output=True, text=True, timeout=300)
+    assert r.returncode == status, r.stderr[-3000:]
+    return (json.loads((out / "summary.json").read_text()) if status == 0 else None), r.stderr
+
+
+@pytest.mark.slow
+def test_a_composite_contract_resumes_from_state_dir_over_zenoh(tmp_path):
+    """Two suppliers and the bench (cases/quadruple_tank_two_vendors.toml), each supplier with a
+    state folder: the controller's second run resumes (every supplier still holds its part) and
+    so does a third after every node was restarted (the suppliers reload their parts from disk).
+    Each has the same C as the fresh run (as a set: the implicit C's redundant rows are pruned
+    within a time budget, so the row count may differ), the same RCI method and W, and no
+    violation. A supplier restarted without its state holds no contract: refused with status 4."""
+    comp = composition_of(TWO_VENDORS)
+    ports = {s.id: free_port() for s in comp.suppliers}
+    b_port = free_port()
+    sup, state = tmp_path / "suppliers", tmp_path / "controller"
+    procs, eps = start_composite(TWO_VENDORS, node_env(), ports, b_port, state_dir=sup)
+    try:
+        fresh, _ = _composite_run(eps, tmp_path / "fresh", state)
+        assert (state / "composite.json").exists() and not (state / "contract.json").exists()
+        again, _ = _composite_run(eps, tmp_path / "again", state)
+        # the kind of the defect: resumed with its bounds between samples (another controller id)
+        inter = [_composite_run(eps, tmp_path / f"inter-{i}", tmp_path / "inter", "--controller-id", "inter",
+                                design="robust-intersample")[0]["runs"][0] for i in range(2)]
+        for key in ("design", "rci_method", "certified", "intersample_guarantee", "W_x_inter", "W_u_inter"):
+            assert inter[1][key] == inter[0][key], key
+        assert inter[1]["intersample_guarantee"] and inter[1]["violations"] == 0
+        for p in procs:
+            assert stop(p) == 0
+        procs, eps = start_composite(TWO_VENDORS, node_env(), ports, b_port, state_dir=sup)
+        restarted, _ = _composite_run(eps, tmp_path / "restarted", state)
+        assert not any("resumed" in e for e in fresh["events"])
+        (f,) = fresh["runs"]
+        rng = np.random.default_rng(7)
+        n = len(f["rci"]["A_x"][0])
+        dirs = np.vstack([np.eye(n), -np.eye(n), rng.normal(size=(20, n))])
+        h_fresh = _support(f["rci"], dirs)
+        for doc in (again, restarted):
+            assert any("resumed composite contract" in e for e in doc["events"]), doc["events"]
+            (a,) = doc["runs"]
+            for key in ("rci_method", "certified", "du_max", "W_x", "W_u", "dc_gain"):
+                assert a[key] == f[key], key
+            for name, r in f["reachable_setpoints"].items():     # equal up to rounding (other redundant rows)
+                got = a["reachable_setpoints"][name]
+                assert np.allclose([got["min"], got["max"]], [r["min"], r["max"]], rtol=1e-9, atol=1e-9), name
+            assert a["violations"] == 0 and a["bench_contract_breaches"] == 0 and a["certified"]
+            np.testing.assert_allclose(_support(a["rci"], dirs), h_fresh, rtol=1e-6, atol=1e-9)
+        np.testing.assert_allclose(_support(inter[1]["rci"], dirs), _support(inter[0]["rci"], dirs), rtol=1e-6, atol=1e-9)
+        assert np.all(_support(inter[0]["rci"], dirs) <= h_fresh + 1e-9)    # smaller than the robust C
+        # a supplier restarted without its state folder holds no contract: refused, nothing run
+        stop(procs[1])
+        sid = comp.suppliers[1].id
+        procs[1] = start_node([sys.executable, "-m", "actuator_node", "serve", "--actuator",
+                               str(supplier_files(TWO_VENDORS, comp)[sid]), "--id", sid,
+                               "--listen", f"tcp/127.0.0.1:{ports[sid]}", "--log-level", "WARNING"], node_env())
+        _, err = _composite_run(eps, tmp_path / "lost", state, status=4)
+        assert f"with supplier {sid!r}" in err and "holds none" in err and "composite.json to renegotiate" in err
+    finally:
+        for p in procs:
+            stop(p)

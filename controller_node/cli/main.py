@@ -78,8 +78,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--retries", type=int, default=3,
                      help="retries of a query without reply, with exponential backoff (default 3)")
     run.add_argument("--state-dir", metavar="DIR",
-                     help="keep the agreed contract in DIR/contract.json; on restart resume it if the actuator "
-                          "holds the same one, refuse loudly if not (one design only)")
+                     help="keep the agreed contract in DIR/contract.json (a composite case: every supplier's in "
+                          "DIR/composite.json); on restart resume it if the actuator (every supplier) holds the "
+                          "same one, refuse loudly if not (one design only)")
     run.add_argument("--substitution", choices=["refuse", "check", "renegotiate"], default="refuse",
                      help="with --state-dir, when the actuator does not hold the stored contract (it was replaced "
                           "or lost its state): refuse (default, exit 4); check whether its error sets for the "

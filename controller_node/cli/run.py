@@ -42,7 +42,8 @@ from ..node.composition import ZenohCompositePort, wait_for_suppliers
 from ..node.errors import ActuatorLost, ActuatorUnavailable, BenchProtocolError, ContractRefused, RemoteError
 from ..node.loop_core import checked_loop_cpu
 from ..node.remote import ActuatorWatch, ZenohActuatorPort
-from ..node.resume import channel_fingerprint, resume, stored_contract
+from ..node.resume import (StoredComposite, channel_fingerprint, composite_fingerprint, resume, resume_composite,
+                           store_composite, stored_composite, stored_contract)
 from ..node.substitution import ContractNotShared, load_basis, on_replacement, store_agreed
 from ..node.switching import run_switching_zenoh
 from .exits import exit_code_for
@@ -126,8 +127,9 @@ class Options:
 def checked_options(args, case: CaseConfig, cf: CaseFile, plan) -> Options:
     """Every option checked against the case and the plan before a session opens (ConfigError)."""
     comp = cf.composition          # several suppliers (controller_node.node.composition), or None
-    if comp is not None and args.state_dir:
-        raise ConfigError("--state-dir: not supported for a composite case (several suppliers' contracts)")
+    if comp is not None and args.substitution != "refuse":
+        raise ConfigError(f"--substitution {args.substitution}: not supported for a composite case (several "
+                          "suppliers' contracts); a supplier that no longer holds its part is refused")
     try:
         keys = Keys(args.prefix, actuator_id(args, comp))
         token_key = keys.controller_liveliness(args.controller_id)
@@ -178,10 +180,15 @@ def connect(session, args, case: CaseConfig, cf: CaseFile, opts: Options):
     return watch, port, bench
 
 
-def stored_or_replaced(args, case: CaseConfig, port, kind: DesignKind, fp: str, events: list):
-    """With ``--state-dir``: the stored contract to resume (id, reply), or None to negotiate afresh.
-    A contract the actuator does not share is refused (ContractNotShared), unless ``--substitution``
-    checks (and renegotiates) a replaced actuator (:func:`controller_node.node.substitution.on_replacement`)."""
+def stored_or_replaced(args, case: CaseConfig, port, kind: DesignKind, fp: str, events: list,
+                       composite: bool = False):
+    """With ``--state-dir``: the stored contract to resume (id, reply; for a composite case a
+    :class:`~controller_node.node.resume.StoredComposite`), or None to negotiate afresh. A
+    contract the actuator (a supplier) does not share is refused (ContractNotShared), unless
+    ``--substitution`` checks (and renegotiates) a replaced actuator
+    (:func:`controller_node.node.substitution.on_replacement`)."""
+    if composite:                  # several suppliers: no substitution (checked_options)
+        return stored_composite(port, args.state_dir, fp)
     try:
         return stored_contract(port, args.state_dir, fp)
     except ContractNotShared as exc:
@@ -191,12 +198,17 @@ def stored_or_replaced(args, case: CaseConfig, port, kind: DesignKind, fp: str, 
 
 
 def agree(args, case: CaseConfig, port, bench: ZenohBench, kind: DesignKind, du, stored, fp: str, events: list,
-          on_round=None):
+          on_round=None, composite: bool = False):
     """The contract of one design: the stored one resumed (C rebuilt for its terms, accepted again:
     that opens a new session), or Algorithm 1 run and its contract accepted (and stored with
     ``--state-dir``); then the bench is bound to the session. Returns (model, negotiation)."""
     decl = port.declare()
-    if stored is not None:
+    if isinstance(stored, StoredComposite):
+        model, neg = resume_composite(case, kind, port, stored)
+        ack = port.accept_replies(stored.replies)
+        events.append(f"resumed composite contract {stored.contract_id[:12]} from {args.state_dir}")
+        log.info("resumed composite contract %s from %s", stored.contract_id[:12], args.state_dir)
+    elif stored is not None:
         cid, content = stored
         reply = ErrorSetReply.model_validate(content)
         # after a substitution C stays the one designed for the agreed terms (design.json)
@@ -207,7 +219,9 @@ def agree(args, case: CaseConfig, port, bench: ZenohBench, kind: DesignKind, du,
     else:
         model, neg = negotiate_design(case, port, du, kind, decl, on_round=on_round)
         ack = port.accept(neg.contract)
-        if args.state_dir and ack.accepted:
+        if args.state_dir and ack.accepted and composite:
+            store_composite(args.state_dir, port, neg.contract, kind, neg.rci.method, fp)
+        elif args.state_dir and ack.accepted:
             store_agreed(args.state_dir, port.reply_for(neg.contract), neg.contract, decl.dc_gain, port.keys.actuator_id,
                          fp, kind, neg.rci.method)
     if not ack.accepted:
@@ -276,8 +290,9 @@ def cmd_run(args) -> int:
             bench = ViewedPlantPort(bench, view.store, case.plant.m)
             on_round = port.on_round
             view.store.status("negotiating")
-        fp = channel_fingerprint(case)
-        stored = stored_or_replaced(args, case, port, plan[0][0], fp, events) if args.state_dir else None
+        fp = channel_fingerprint(case) if cf.composition is None else composite_fingerprint(case, cf.composition)
+        composite = cf.composition is not None
+        stored = stored_or_replaced(args, case, port, plan[0][0], fp, events, composite) if args.state_dir else None
         for kind, du in plan:
             if kind is DesignKind.SWITCHING:        # two contracts, switched during the loop
                 sw_name = loop_id(case, kind, case.switching.du_slow)
@@ -296,7 +311,7 @@ def cmd_run(args) -> int:
                 summary(complete=False)
                 continue
             t0 = time.perf_counter()
-            model, neg = agree(args, case, port, bench, kind, du, stored, fp, events, on_round)
+            model, neg = agree(args, case, port, bench, kind, du, stored, fp, events, on_round, composite)
             t_neg += time.perf_counter() - t0
             d = build_controller(case, model, neg, kind)
             lid = loop_id(case, kind, neg.contract.du_max)

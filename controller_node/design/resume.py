@@ -24,7 +24,7 @@ from .build import negotiate_design
 from .case import CaseConfig
 from .kinds import DesignKind
 
-__all__ = ["StoredTerms", "StoredTermsPort", "resume_design"]
+__all__ = ["StoredTerms", "StoredTermsPort", "resume_design", "resume_with_port", "terms_of_reply"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -84,14 +84,33 @@ def resume_design(case: CaseConfig, kind: DesignKind, live: Declaration, terms: 
     the contract monitor checks the actuator against: after a substitution, the new actuator's
     reply, inside the terms C was designed for. NegotiationError if the terms no longer give a
     certified, non-empty C."""
-    kind = DesignKind(kind)
-    port = StoredTermsPort(live, terms)
-    try:
-        model, neg = negotiate_design(case, port, terms.du_max, kind, port.declare(), progress, max_rounds=1,
-                                      method=terms.rci_method)
-    except NegotiationError as exc:
-        raise NegotiationError(f"the stored contract no longer gives an acceptable C: {exc}") from None
+    model, neg = resume_with_port(case, kind, StoredTermsPort(live, terms), terms.du_max, terms.rci_method, progress)
     c = contract_terms or terms
     contract = dataclasses.replace(neg.contract, W_x=np.asarray(c.W_x, float), W_u=np.asarray(c.W_u, float),
                                    W_x_paper=None if c.W_x_paper is None else np.asarray(c.W_x_paper, float))
     return model, dataclasses.replace(neg, contract=contract)
+
+
+def resume_with_port(case: CaseConfig, kind: DesignKind, port, du_max, method: RCIMethod | None = None,
+                     progress: bool = True) -> tuple[IncrementalModel, NegotiationResult]:
+    """One round of Algorithm 1 for design ``kind`` at ``du_max`` against a port that answers from
+    stored terms (a :class:`StoredTermsPort`, or a composite port over one per supplier): the
+    steps of a fresh negotiation, C built with ``method`` (None: the case's). NegotiationError if
+    the terms no longer give a certified, non-empty C."""
+    kind = DesignKind(kind)
+    try:
+        return negotiate_design(case, port, np.asarray(du_max, float), kind, port.declare(), progress, max_rounds=1,
+                                method=method)
+    except NegotiationError as exc:
+        raise NegotiationError(f"the stored contract no longer gives an acceptable C: {exc}") from None
+
+
+def terms_of_reply(reply, rci_method: RCIMethod | None = None) -> StoredTerms:
+    """The terms an actuator's stored reply (a :class:`protocol.messages.ErrorSetReply`, or
+    anything with its fields) states: its Delta U, T_s, error sets and inter-sample bounds."""
+    def arr(v):
+        return None if v is None else np.asarray(v, float)
+
+    return StoredTerms(np.asarray(reply.du_max, float), float(reply.ts), np.asarray(reply.W_x, float),
+                       np.asarray(reply.W_u, float), arr(reply.W_x_paper), arr(reply.W_x_inter), arr(reply.W_u_inter),
+                       rci_method=rci_method)

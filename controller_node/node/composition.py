@@ -155,8 +155,15 @@ class CompositePort:
     def accept(self, contract: Contract, accepted: bool = True):
         """Accept the contract with every supplier (each its own reply); returns their acks. A
         supplier that refuses is a NegotiationError naming it."""
+        return self.accept_replies(self.supplier_replies(contract), accepted)
+
+    def accept_replies(self, replies: list, accepted: bool = True):
+        """Accept with every supplier its reply (``replies`` in the order of ``parts``: a fresh
+        contract's, or the stored ones of a resumed contract); returns their acks."""
+        if len(replies) != len(self.parts):
+            raise ValueError(f"accept_replies: {len(replies)} replies for {len(self.parts)} suppliers")
         acks = []
-        for p, rep in zip(self.parts, self.supplier_replies(contract)):
+        for p, rep in zip(self.parts, replies):
             ack = p.port.accept_reply(rep, accepted)
             if accepted and not ack.accepted:
                 raise NegotiationError(f"{self._where(p)} refused the contract: {ack.message}")
@@ -165,9 +172,12 @@ class CompositePort:
 
     def bench_acceptance(self, contract: Contract, controller_id: str | None) -> CompositeAcceptance:
         """The message that opens this controller's session on the composite plant's bench."""
-        parts = [SupplierTerms(supplier_id=p.id, inputs=list(p.inputs), reply=rep)
-                 for p, rep in zip(self.parts, self.supplier_replies(contract))]
-        return CompositeAcceptance(ts=float(contract.ts), parts=parts, controller_id=controller_id)
+        return self.acceptance_of(self.supplier_replies(contract), float(contract.ts), controller_id)
+
+    def acceptance_of(self, replies: list, ts: float, controller_id: str | None) -> CompositeAcceptance:
+        """The bench's session request carrying ``replies`` (in the order of ``parts``)."""
+        parts = [SupplierTerms(supplier_id=p.id, inputs=list(p.inputs), reply=rep) for p, rep in zip(self.parts, replies)]
+        return CompositeAcceptance(ts=float(ts), parts=parts, controller_id=controller_id)
 
 
 class ZenohCompositePort(CompositePort):
@@ -191,9 +201,14 @@ class ZenohCompositePort(CompositePort):
     def accept(self, contract: Contract, accepted: bool = True):
         """Accept with every supplier, then open this controller's session on the bench; returns the
         bench's :class:`~protocol.messages.ContractAck` (``session_key`` is kept)."""
-        super().accept(contract, accepted)
+        return self.accept_replies(self.supplier_replies(contract), accepted)
+
+    def accept_replies(self, replies: list, accepted: bool = True):
+        """:meth:`CompositePort.accept_replies`, then the session on the bench (as :meth:`accept`):
+        a resumed composite contract is accepted again with its stored replies."""
+        super().accept_replies(replies, accepted)
         cid = None if self.controller_id == DEFAULT_CONTROLLER_ID else self.controller_id
-        acc = self.bench_acceptance(contract, cid)
+        acc = self.acceptance_of(replies, float(replies[0].ts), cid)
         ack = query(self.session, self.bench_keys.contract, acc, ContractAck, self.timeout, self.retries)
         if ack.contract_id != content_hash(acc):
             raise RemoteError(ErrorCode.BAD_VALUE, "the bench's acknowledgement names another contract")
