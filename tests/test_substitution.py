@@ -121,3 +121,23 @@ def test_replaced_actuator_better_keeps_contract_and_C_worse_is_refused_or_reneg
         assert b5 is not None and b5.W_x.tolist() == r5["W_x_declared"] and b5.u_hi.tolist() == [0.45]
     finally:
         assert stop(proc) == 0
+
+
+def test_the_basis_keeps_the_design_kind_and_method_typed():
+    """design.json stores the design kind and the RCI method as their names; read back they are
+    the enums again. A file of an earlier version (without them) reads as None: the case's method
+    is used again. A typo or ``auto`` (not a method that built a C) is refused with the field."""
+    from controller_node.core.rci.result import RCIMethod
+    from controller_node.design.kinds import DesignKind
+
+    b = basis(design=DesignKind.ROBUST_INTERSAMPLE, rci_method=RCIMethod.EXACT)
+    doc = b.doc()
+    assert doc["design"] == "robust-intersample" and doc["rci_method"] == "exact"
+    back = Basis.from_doc(doc)
+    assert back.design is DesignKind.ROBUST_INTERSAMPLE and back.rci_method is RCIMethod.EXACT
+    old = {k: v for k, v in doc.items() if k not in ("design", "rci_method")}
+    assert Basis.from_doc(old).design is None and Basis.from_doc(old).rci_method is None
+    with pytest.raises(ValueError, match="design: unknown design kind 'robust_intersample'"):
+        Basis.from_doc({**doc, "design": "robust_intersample"})
+    with pytest.raises(ValueError, match="rci_method: expected the method that built C"):
+        Basis.from_doc({**doc, "rci_method": "auto"})

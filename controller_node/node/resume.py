@@ -82,7 +82,7 @@ def resume(case: CaseConfig, kind: DesignKind, reply: ErrorSetReply, decl: Decla
     held = terms_of_reply(reply)
     if basis is None:
         return resume_design(case, kind, decl, held, progress=progress)
-    method = RCIMethod(basis.rci_method) if basis.rci_method and basis.design == kind else None
+    method = basis.rci_method if basis.design is kind else None
     designed = StoredTerms(basis.du_max, basis.ts, basis.W_x, basis.W_u, held.W_x_paper,
                            held.W_x_inter if basis.W_x_inter is None else basis.W_x_inter,
                            held.W_u_inter if basis.W_u_inter is None else basis.W_u_inter,

@@ -33,6 +33,7 @@ from protocol.config import ConfigError
 from protocol.contract_store import ContractMismatch, load_contract, save_contract
 
 from ..core.negotiation import Contract, NegotiationError
+from ..core.rci.result import RCIMethod
 from ..design.build import model_for
 from ..design.case import CaseConfig
 from ..design.kinds import DesignKind
@@ -85,8 +86,8 @@ class Basis:
     contract_id: str          # the contract C was designed with
     held: str                 # the contract both sides hold now (== contract_id until a substitution)
     actuator_id: str = ""
-    design: str = ""          # the DesignKind C was designed for
-    rci_method: str = ""      # the RCIMethod that built C (exact or implicit)
+    design: DesignKind | None = None       # the design kind C was designed for (None: an earlier file)
+    rci_method: RCIMethod | None = None    # the method that built C (None: an earlier file)
     W_x_inter: np.ndarray | None = None   # the inter-sample bounds (a robust-intersample design)
     W_u_inter: np.ndarray | None = None
 
@@ -105,10 +106,17 @@ class Basis:
             raise ValueError("u_lo: must be < u_hi in every entry")
         if self.dc_gain is not None:
             object.__setattr__(self, "dc_gain", _vec(self.dc_gain, "dc_gain", m))
-        if self.design and self.design not in set(DesignKind):
-            raise ValueError(f"design: unknown design kind {self.design!r}")
-        if self.rci_method not in ("", "exact", "implicit"):
-            raise ValueError(f"rci_method: expected exact or implicit, got {self.rci_method!r}")
+        try:     # read from a file as strings ("" in files that had the key but no value)
+            object.__setattr__(self, "design", DesignKind(self.design) if self.design else None)
+        except ValueError:
+            raise ValueError(f"design: unknown design kind {self.design!r}; one of "
+                             f"{', '.join(map(str, DesignKind))}") from None
+        try:
+            object.__setattr__(self, "rci_method", RCIMethod(self.rci_method) if self.rci_method else None)
+        except ValueError:
+            raise ValueError(f"rci_method: expected exact or implicit, got {self.rci_method!r}") from None
+        if self.rci_method is RCIMethod.AUTO:
+            raise ValueError("rci_method: expected the method that built C (exact or implicit), got auto")
         if (self.W_x_inter is None) != (self.W_u_inter is None):
             raise ValueError("W_x_inter, W_u_inter: give both or neither")
         if self.W_x_inter is not None:
@@ -124,8 +132,9 @@ class Basis:
         out = {"du_max": self.du_max.tolist(), "ts": float(self.ts), "W_x": self.W_x.tolist(),
                "W_u": self.W_u.tolist(), "u_lo": self.u_lo.tolist(), "u_hi": self.u_hi.tolist(),
                "dc_gain": None if self.dc_gain is None else self.dc_gain.tolist(), "contract_id": self.contract_id,
-               "held": self.held, "actuator_id": self.actuator_id, "design": self.design,
-               "rci_method": self.rci_method}
+               "held": self.held, "actuator_id": self.actuator_id,
+               "design": "" if self.design is None else str(self.design),
+               "rci_method": "" if self.rci_method is None else str(self.rci_method)}
         if self.W_x_inter is not None:
             out.update({"W_x_inter": self.W_x_inter.tolist(), "W_u_inter": self.W_u_inter.tolist()})
         return out
@@ -218,7 +227,7 @@ def save_basis(state_dir, basis: Basis, fingerprint: str):
 
 
 def store_agreed(state_dir, rep, contract: Contract, decl_dc_gain, actuator_id: str, fingerprint: str,
-                 design: DesignKind | str = "", rci_method: str = "") -> str:
+                 design: DesignKind | None = None, rci_method: RCIMethod | None = None) -> str:
     """Keep a freshly agreed contract in ``DIR``: the actuator's reply (``contract.json``) and the
     terms C was designed for, with the design kind and the RCI method (``design.json``,
     :func:`basis_for`). Returns the contract id."""
@@ -229,11 +238,11 @@ def store_agreed(state_dir, rep, contract: Contract, decl_dc_gain, actuator_id: 
 
 
 def basis_for(contract: Contract, contract_id: str, decl_dc_gain=None, actuator_id: str = "",
-              design: DesignKind | str = "", rci_method: str = "") -> Basis:
+              design: DesignKind | None = None, rci_method: RCIMethod | None = None) -> Basis:
     """The basis of a freshly negotiated contract (:class:`controller_node.core.negotiation.Contract`)."""
     return Basis(contract.du_max, float(contract.ts), contract.W_x, contract.W_u, contract.u_lo, contract.u_hi,
                  None if decl_dc_gain is None else np.asarray(decl_dc_gain, float), contract_id, contract_id,
-                 actuator_id, str(design), str(rci_method), contract.W_x_inter, contract.W_u_inter)
+                 actuator_id, design, rci_method, contract.W_x_inter, contract.W_u_inter)
 
 
 def load_basis(state_dir, held: str, fingerprint: str | None = None) -> Basis | None:
