@@ -2,7 +2,8 @@
 
     sudo python benchmarks/trace_loop.py [--loops 3] [--steps 34] [--keep trace.txt]
 
-Needs root and tracefs (mounted at /sys/kernel/tracing if it is not). Runs the vehicle case's
+Needs root and tracefs mounted at /sys/kernel/tracing (``mount -t tracefs nodev /sys/kernel/tracing``
+first if it is not: this script mounts nothing). Runs the vehicle case's
 0.3 degree contract as ``make bench``'s latency section does (an actuator node with a lockstep
 bench, this process the controller, busy polling on both), with ``CASCADE_TRACE=1`` in both
 processes (protocol.trace: a marker at each stage of a step) and the scheduler's switch and
@@ -31,11 +32,7 @@ import sys
 from collections import Counter
 from pathlib import Path
 
-os.environ["CASCADE_TRACE"] = "1"       # before protocol.trace is imported, here and in the node
-
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "benchmarks"))
 
 TRACEFS = Path("/sys/kernel/tracing")
 EVENTS = ("sched/sched_switch", "sched/sched_wakeup")
@@ -44,13 +41,14 @@ SWITCH_NEXT = re.compile(r"next_comm=(.+?) next_pid=(\d+)")
 
 
 def tracefs_ready() -> str | None:
-    """None if the kernel's trace can be used here, else why not."""
+    """None if the kernel's trace can be used here as it is, else why not. Only looks: it mounts
+    nothing and changes no setting."""
     if os.geteuid() != 0:
         return "needs root (the kernel's trace is root's)"
     if not (TRACEFS / "trace_marker").exists():
-        os.system(f"mount -t tracefs nodev {TRACEFS} >/dev/null 2>&1")
-    if not (TRACEFS / "trace_marker").exists():
-        return f"no tracefs at {TRACEFS} (mount -t tracefs nodev {TRACEFS} failed)"
+        return f"no tracefs at {TRACEFS} (mount it first: mount -t tracefs nodev {TRACEFS})"
+    if not os.access(TRACEFS / "trace_marker", os.W_OK) or not os.access(TRACEFS / "tracing_on", os.W_OK):
+        return f"tracefs at {TRACEFS} is not writable here"
     return None
 
 
@@ -152,6 +150,9 @@ def main(argv=None) -> int:
     if why is not None:
         print(f"trace_loop: cannot trace here: {why}", file=sys.stderr)
         return 2
+    # the markers on, before protocol.trace is imported: in this process (the controller) and in
+    # the nodes it starts (they inherit the environment); main() only, never at import
+    os.environ["CASCADE_TRACE"] = "1"
     from protocol import trace
     from protocol.cli import pin_blas_threads
 
@@ -230,4 +231,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    sys.path[:0] = [str(ROOT), str(ROOT / "benchmarks")]     # run as a script (sudo python benchmarks/...)
     sys.exit(main())
