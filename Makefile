@@ -12,7 +12,7 @@ VIEW_PORT ?= 8765
 VIEW_ARG := $(if $(VIEW),--view 127.0.0.1:$(VIEW_PORT),)
 CHROMIUM := $(VENV)/.chromium
 
-.PHONY: all demo demo-select test reproduce bench clean
+.PHONY: all demo demo-select test test-privileged reproduce bench clean
 
 all: test
 
@@ -28,11 +28,19 @@ $(CHROMIUM): | $(STAMP)
 	touch $(CHROMIUM)
 
 # two workers (pytest-xdist, one test file per worker at a time), then alone the tests marked
-# serial (they assert a timing bound that the other worker's load would blur); TEST_JOBS=1: serial
+# serial (they assert a timing bound that the other worker's load would blur); TEST_JOBS=1: serial.
+# Tests marked privileged (they change the machine: kernel trace settings, network namespaces)
+# are skipped here: make test-privileged, as root.
 TEST_JOBS ?= 2
 test: $(STAMP) $(CHROMIUM)
 	$(PY) -m pytest -q -n $(TEST_JOBS) --dist loadfile -m "not serial"
 	$(PY) -m pytest -q -m serial
+
+# each privileged test alone, in a pytest of its own (root; the kernel trace test also needs
+# tracefs mounted: mount -t tracefs nodev /sys/kernel/tracing; nothing here mounts it)
+test-privileged: $(STAMP)
+	CASCADE_TEST_KERNEL_TRACE=1 $(PY) -m pytest -q -m privileged tests/test_trace.py
+	CASCADE_TEST_NETNS=1 $(PY) -m pytest -q -m privileged tests/test_two_hosts.py
 
 reproduce: $(STAMP)
 	$(PY) -m casestudy.reproduce --out $(OUT) $(CASE_ARG)

@@ -103,47 +103,20 @@ def ask(session, key, payload: bytes, timeout=5.0):
     return "err", decode(r.err.payload.to_bytes(), ErrorReply)
 
 
-def controller(port: int, out, *extra, env=None, **kw):
-    """``controller-node run`` for the vehicle case against the actuator on 127.0.0.1:port, as a
-    process with pipes (``env`` adds variables; ``extra`` are more flags)."""
-    import subprocess
-    import sys
-
-    from casestudy.demo import _env
-
-    cmd = [sys.executable, "-m", "controller_node", "run", "--plant", str(CASE), "--connect", f"tcp/127.0.0.1:{port}",
-           "--listen", "tcp/127.0.0.1:0", "--out", str(out), *extra]
-    return subprocess.Popen(cmd, env={**_env(), **(env or {})}, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, **kw)
-
-
 def _actuator_factory():
     import pytest
 
     @pytest.fixture
-    def actuator():
-        """Factory: start an actuator-node (vehicle case) with extra flags; all stopped at teardown."""
-        import os
-        import signal
-
-        from casestudy.demo import free_port, start_actuator, stop
-
-        procs = []
+    def actuator(procs):
+        """Factory: start an actuator-node (vehicle case) with extra flags, owned by the test's
+        ``procs`` (tests/processes.py): all stopped at teardown, frozen ones too."""
+        from casestudy.demo import free_port
 
         def start(*extra, port=None, model=ACTUATOR):
             port = port or free_port()
-            p = start_actuator(port, model, CASE, extra=list(extra))
-            procs.append(p)
-            return p, port
+            return procs.start_actuator(port, model, CASE, extra=list(extra)), port
 
-        yield start
-        for p in procs:
-            if p.poll() is None:
-                try:
-                    os.kill(p.pid, signal.SIGCONT)
-                except ProcessLookupError:
-                    pass
-                stop(p)
+        return start
 
     return actuator
 

@@ -5,33 +5,32 @@ the OEM file is refused by both nodes."""
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 
 import pytest
 
-from casestudy.demo import _env, free_port, start_actuator, stop
+from casestudy.demo import _env, free_port
 
 from helpers import ROOT
 
 CASES = ROOT / "cases"
 
 
-def run_controller(case, port, out, *extra, timeout=240):
-    return subprocess.run([sys.executable, "-m", "controller_node", "run", "--plant", str(case),
-                           "--connect", f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0",
-                           "--out", str(out), *extra], env=_env(), capture_output=True, text=True, timeout=timeout)
+def run_controller(procs, case, port, out, *extra, timeout=240):
+    return procs.run([sys.executable, "-m", "controller_node", "run", "--plant", str(case),
+                      "--connect", f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0",
+                      "--out", str(out), *extra], env=_env(), capture_output=True, text=True, timeout=timeout)
 
 
 @pytest.mark.parametrize("name, contract", [("quadruple_tank", ["0.5", "0.5"]), ("servo", ["10"])])
-def test_one_contract_over_zenoh(tmp_path, name, contract):
+def test_one_contract_over_zenoh(procs, tmp_path, name, contract):
     case, act = CASES / f"{name}.toml", CASES / f"{name}_actuator.toml"
     port = free_port()
-    proc = start_actuator(port, act, case, extra=["--id", name])
+    proc = procs.start_actuator(port, act, case, extra=["--id", name])
     try:
-        r = run_controller(case, port, tmp_path, "--id", name, "--designs", "robust", "--contract", *contract)
+        r = run_controller(procs, case, port, tmp_path, "--id", name, "--designs", "robust", "--contract", *contract)
     finally:
-        assert stop(proc) == 0
+        assert procs.stop(proc) == 0
     assert r.returncode == 0, r.stderr
     doc = json.loads((tmp_path / "summary.json").read_text())
     assert doc["transport"] == "zenoh" and doc["complete"] and doc["case"] == name
@@ -45,12 +44,12 @@ def test_one_contract_over_zenoh(tmp_path, name, contract):
         assert (tmp_path / f).exists()
 
 
-def test_a_misspelled_key_is_refused_by_both_nodes(tmp_path):
+def test_a_misspelled_key_is_refused_by_both_nodes(procs, tmp_path):
     bad = tmp_path / "servo.toml"
     bad.write_text((CASES / "servo.toml").read_text().replace("[constraints]\n", "[constraints]\nx_mx = [1.0]\n"))
-    r = run_controller(bad, free_port(), tmp_path, "--wait", "1")
+    r = run_controller(procs, bad, free_port(), tmp_path, "--wait", "1")
     assert r.returncode == 2 and "x_mx" in r.stderr and "Traceback" not in r.stderr
-    a = subprocess.run([sys.executable, "-m", "actuator_node", "serve", "--actuator", str(CASES / "servo_actuator.toml"),
-                        "--bench-case", str(bad), "--listen", f"tcp/127.0.0.1:{free_port()}"],
-                       env=_env(), capture_output=True, text=True, timeout=60)
+    a = procs.run([sys.executable, "-m", "actuator_node", "serve", "--actuator", str(CASES / "servo_actuator.toml"),
+                   "--bench-case", str(bad), "--listen", f"tcp/127.0.0.1:{free_port()}"],
+                  env=_env(), capture_output=True, text=True, timeout=60)
     assert a.returncode == 2 and "x_mx" in a.stderr and "Traceback" not in a.stderr

@@ -24,9 +24,9 @@ REF_MAX_EQ = 0.2618  # largest yaw-rate equilibrium in C for the 0.3 degree cont
 REF_MAX_EQ_NOMINAL = 0.285  # the same without error sets
 
 
-def run(module: str, *args) -> subprocess.CompletedProcess:
+def run(procs, module: str, *args) -> subprocess.CompletedProcess:
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    return subprocess.run(
+    return procs.run(
         [sys.executable, "-m", module, *map(str, args)],
         cwd=ROOT, env=env, capture_output=True, text=True, timeout=120,
     )
@@ -67,14 +67,14 @@ def error_sets_args(act=ACT, plant=CASE, ts="0.3", du=("0.005",)):
     return ["error-sets", "--actuator", act, "--plant", plant, "--ts", ts, "--du-max", *du]
 
 
-def error_sets_json(du: float) -> dict:
-    res = run("actuator_node", *error_sets_args(du=(repr(du),)))
+def error_sets_json(procs, du: float) -> dict:
+    res = run(procs, "actuator_node", *error_sets_args(du=(repr(du),)))
     assert res.returncode == 0, res.stderr
     return strict_json(res.stdout)
 
 
-def test_error_sets_good_call_matches_reference_numbers():
-    doc = error_sets_json(0.005)
+def test_error_sets_good_call_matches_reference_numbers(procs):
+    doc = error_sets_json(procs, 0.005)
     assert len(doc["W_x"]) == 2 and len(doc["W_u"]) == 1 and len(doc["W_x_paper"]) == 2
     scale = 0.005 / REF_DU
     assert doc["W_x"][0] == pytest.approx(REF_WX[0] * scale, rel=0.01)
@@ -84,8 +84,8 @@ def test_error_sets_good_call_matches_reference_numbers():
     assert all(w <= p for w, p in zip(doc["W_x"], doc["W_x_paper"]))
 
 
-def test_error_sets_are_linear_in_du_max():
-    one, two = error_sets_json(0.005), error_sets_json(0.010)
+def test_error_sets_are_linear_in_du_max(procs):
+    one, two = error_sets_json(procs, 0.005), error_sets_json(procs, 0.010)
     for key in ("W_x", "W_u", "W_x_paper", "W_u_paper"):
         assert two[key] == pytest.approx([2 * w for w in one[key]], rel=1e-9), key
 
@@ -116,9 +116,9 @@ BAD_ACTUATOR_FILE = [
 
 
 @pytest.mark.parametrize("edits, needle", BAD_ACTUATOR_FILE)
-def test_error_sets_bad_actuator_file(tmp_path, edits, needle):
+def test_error_sets_bad_actuator_file(procs, tmp_path, edits, needle):
     act = variant(tmp_path, ACT, edits, "bad_actuator.toml")
-    line = assert_one_line_error(run("actuator_node", *error_sets_args(act=act)), needle)
+    line = assert_one_line_error(run(procs, "actuator_node", *error_sets_args(act=act)), needle)
     assert "bad_actuator.toml" in line  # the file is named too
 
 
@@ -133,9 +133,9 @@ BAD_PLANT_FILE = [
 
 
 @pytest.mark.parametrize("edits, needle", BAD_PLANT_FILE)
-def test_error_sets_bad_plant_file(tmp_path, edits, needle):
+def test_error_sets_bad_plant_file(procs, tmp_path, edits, needle):
     plant = variant(tmp_path, CASE, edits, "bad_plant.toml")
-    line = assert_one_line_error(run("actuator_node", *error_sets_args(plant=plant)), needle)
+    line = assert_one_line_error(run(procs, "actuator_node", *error_sets_args(plant=plant)), needle)
     assert "bad_plant.toml" in line
 
 
@@ -156,15 +156,15 @@ BAD_ERROR_SETS_FLAGS = [
 
 
 @pytest.mark.parametrize("kwargs, needle", BAD_ERROR_SETS_FLAGS)
-def test_error_sets_bad_flags(kwargs, needle):
-    assert_one_line_error(run("actuator_node", *error_sets_args(**kwargs)), needle)
+def test_error_sets_bad_flags(procs, kwargs, needle):
+    assert_one_line_error(run(procs, "actuator_node", *error_sets_args(**kwargs)), needle)
 
 
-def test_error_sets_missing_flag():
+def test_error_sets_missing_flag(procs):
     args = error_sets_args()
     i = args.index("--ts")
     del args[i : i + 2]
-    assert_one_line_error(run("actuator_node", *args), "--ts")
+    assert_one_line_error(run(procs, "actuator_node", *args), "--ts")
 
 
 # controller-node rci ---------------------------------------------------------------------------
@@ -178,14 +178,14 @@ def rci_args(case=CASE, du=("0.3",), wx=("0.0178", "0.0240"), wu=("0.0041",)):
     return args
 
 
-def rci_json(**kwargs) -> dict:
-    res = run("controller_node", *rci_args(**kwargs))
+def rci_json(procs, **kwargs) -> dict:
+    res = run(procs, "controller_node", *rci_args(**kwargs))
     assert res.returncode == 0, res.stderr
     return strict_json(res.stdout)
 
 
-def test_rci_good_call():
-    doc = rci_json()
+def test_rci_good_call(procs):
+    doc = rci_json(procs)
     assert doc["empty"] is False
     assert doc["facets"] > 0
     assert len(doc["A"]) == len(doc["b"]) == doc["facets"]
@@ -194,15 +194,15 @@ def test_rci_good_call():
     assert doc["max_equilibrium"] == pytest.approx(REF_MAX_EQ, rel=0.01)
 
 
-def test_rci_nominal_is_larger_than_robust():
-    nominal = rci_json(wx=None, wu=None)
+def test_rci_nominal_is_larger_than_robust(procs):
+    nominal = rci_json(procs, wx=None, wu=None)
     assert nominal["empty"] is False
     assert nominal["max_equilibrium"] == pytest.approx(REF_MAX_EQ_NOMINAL, rel=0.01)
     assert nominal["max_equilibrium"] > REF_MAX_EQ * 1.02
 
 
-def test_rci_empty_result_is_valid_json():
-    doc = rci_json(wx=("10", "10"))  # a W_x this large leaves no invariant set
+def test_rci_empty_result_is_valid_json(procs):
+    doc = rci_json(procs, wx=("10", "10"))  # a W_x this large leaves no invariant set
     assert doc["empty"] is True
     assert "A" not in doc and "max_equilibrium" not in doc
 
@@ -222,9 +222,9 @@ BAD_CASE_FILE = [
 
 
 @pytest.mark.parametrize("edits, needle", BAD_CASE_FILE)
-def test_rci_bad_case_file(tmp_path, edits, needle):
+def test_rci_bad_case_file(procs, tmp_path, edits, needle):
     case = variant(tmp_path, CASE, edits, "bad_case.toml")
-    line = assert_one_line_error(run("controller_node", *rci_args(case=case)), needle)
+    line = assert_one_line_error(run(procs, "controller_node", *rci_args(case=case)), needle)
     assert "bad_case.toml" in line
 
 
@@ -242,12 +242,12 @@ BAD_RCI_FLAGS = [
 
 
 @pytest.mark.parametrize("kwargs, needle", BAD_RCI_FLAGS)
-def test_rci_bad_flags(kwargs, needle):
-    assert_one_line_error(run("controller_node", *rci_args(**kwargs)), needle)
+def test_rci_bad_flags(procs, kwargs, needle):
+    assert_one_line_error(run(procs, "controller_node", *rci_args(**kwargs)), needle)
 
 
-def test_rci_missing_case_flag():
-    assert_one_line_error(run("controller_node", "rci", "--du-max-deg", "0.3"), "--case")
+def test_rci_missing_case_flag(procs):
+    assert_one_line_error(run(procs, "controller_node", "rci", "--du-max-deg", "0.3"), "--case")
 
 
 @pytest.mark.parametrize("cmd", [
@@ -256,9 +256,9 @@ def test_rci_missing_case_flag():
 ], ids=["serve", "run"])
 @pytest.mark.parametrize("value, needle", [("-1", "must be >= 0"), ("70000", "at most 60000"), ("nan", "finite"),
                                            ("x", "not a number")])
-def test_busy_poll_ms_is_checked_before_anything_runs(cmd, value, needle):
+def test_busy_poll_ms_is_checked_before_anything_runs(procs, cmd, value, needle):
     """--busy-poll-ms (both nodes): a bad value is one line and status 2, before any session opens."""
-    assert_one_line_error(run(*cmd, "--busy-poll-ms", value), "--busy-poll-ms", needle)
+    assert_one_line_error(run(procs, *cmd, "--busy-poll-ms", value), "--busy-poll-ms", needle)
 
 
 def test_checked_busy_poll():

@@ -1,7 +1,6 @@
 """protocol.codec: round trips, error codes, and robustness to any bytes."""
 
 import math
-import subprocess
 import sys
 
 import msgpack
@@ -426,13 +425,13 @@ def test_deep_nesting():
         assert_decodes_or_protocol_error(payload)
 
 
-def test_importable_without_zenoh():
+def test_importable_without_zenoh(procs):
     code = (
         "import sys; sys.modules['zenoh'] = None\n"
         "import protocol, protocol.messages, protocol.codec, protocol.keys\n"
         "assert 'zenoh' not in [m.split('.')[0] for m in sys.modules if sys.modules[m]]\n"
     )
-    subprocess.run([sys.executable, "-c", code], check=True)
+    procs.run([sys.executable, "-c", code], check=True, timeout=60)
 
 
 # --- the loop's fast path: it must agree with the full validation ------------------------------

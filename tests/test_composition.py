@@ -9,7 +9,6 @@ opens a session only for a composite contract that every vendor confirms holding
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 
 import numpy as np
@@ -21,7 +20,7 @@ from actuator_node.error_sets import error_sets
 from actuator_node.model import load_actuator
 from actuator_node.port import LocalActuatorPort
 from casestudy.composition import local_parts, start_composite, supplier_files
-from casestudy.demo import _env, free_port, start_actuator, stop
+from casestudy.demo import _env, free_port
 from controller_node.case import load_case
 from controller_node.composition import CompositePort
 from controller_node.design import negotiate_design
@@ -161,41 +160,44 @@ def test_bad_composition_tables_are_refused_clearly(name, text, needle):
     assert needle in str(exc.value)
 
 
-def test_bad_composite_case_and_bench_flags_exit_2(tmp_path):
+def test_bad_composite_case_and_bench_flags_exit_2(procs, tmp_path):
     bad = tmp_path / "two.toml"
     bad.write_text(CASE.read_text().replace('inputs = ["v2"]', 'inputs = ["v1"]'))
-    r = subprocess.run([sys.executable, "-m", "controller_node", "run", "--plant", str(bad), "--wait", "1",
-                        "--out", str(tmp_path)], env=_env(), capture_output=True, text=True, timeout=60)
+    r = procs.run([sys.executable, "-m", "controller_node", "run", "--plant", str(bad), "--wait", "1",
+                   "--out", str(tmp_path)], env=_env(), capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "already driven by supplier 'pump_a'" in r.stderr and "Traceback" not in r.stderr
-    r = subprocess.run([sys.executable, "-m", "actuator_node", "bench", "--bench-case", str(CASE),
-                        "--bench-actuator", f"pump_a={FILES['pump_a']}", "--bench-actuator", f"pump_c={FILES['pump_b']}"],
-                       env=_env(), capture_output=True, text=True, timeout=60)
+    r = procs.run([sys.executable, "-m", "actuator_node", "bench", "--bench-case", str(CASE),
+                   "--bench-actuator", f"pump_a={FILES['pump_a']}", "--bench-actuator", f"pump_c={FILES['pump_b']}"],
+                  env=_env(), capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "'pump_c' is not a supplier of the case; suppliers: pump_a, pump_b" in r.stderr
 
 
 # --- real processes over Zenoh ---------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
-def nodes():
+def nodes(module_procs):
+    """casestudy.composition.start_composite (what make demo runs), its processes owned here."""
     env = _env()
     ports = {"pump_a": free_port(), "pump_b": free_port()}
-    procs, eps = start_composite(CASE, env, ports, free_port())
-    yield procs, eps, ports
-    for p in procs:
-        assert stop(p) == 0, "a node did not stop cleanly on SIGTERM"
+    started, eps = start_composite(CASE, env, ports, free_port())
+    for p in started:
+        module_procs.adopt(p)
+    yield started, eps, ports
+    for p in started:
+        assert module_procs.stop(p) == 0, "a node did not stop cleanly on SIGTERM"
 
 
-def _controller(case, eps, out, *extra):
+def _controller(procs, case, eps, out, *extra):
     cmd = [sys.executable, "-m", "controller_node", "run", "--plant", str(case), "--listen", "tcp/127.0.0.1:0",
            "--out", str(out), "--wait", "10", *extra]
     for ep in eps:
         cmd += ["--connect", ep]
-    return subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=180)
+    return procs.run(cmd, env=_env(), capture_output=True, text=True, timeout=180)
 
 
-def test_two_vendors_and_the_bench_over_zenoh_no_violation(nodes, tmp_path):
+def test_two_vendors_and_the_bench_over_zenoh_no_violation(procs, nodes, tmp_path):
     _, eps, _ = nodes
-    r = _controller(CASE, eps, tmp_path, "--designs", "robust", "--contract", "0.5", "0.5")
+    r = _controller(procs, CASE, eps, tmp_path, "--designs", "robust", "--contract", "0.5", "0.5")
     assert r.returncode == 0, r.stderr
     doc = json.loads((tmp_path / "summary.json").read_text())
     assert doc["transport"] == "zenoh" and doc["complete"] and doc["case"] == "quadruple_tank_two_vendors"
@@ -237,17 +239,17 @@ def test_the_bench_refuses_a_contract_no_vendor_holds(nodes):
         s.close()
 
 
-def test_a_vendor_node_with_two_inputs_is_refused_over_zenoh(nodes, tmp_path):
+def test_a_vendor_node_with_two_inputs_is_refused_over_zenoh(procs, nodes, tmp_path):
     _, eps, _ = nodes
     port = free_port()
-    wide = start_actuator(port, ROOT / "cases" / "quadruple_tank_actuator.toml", ROOT / "cases" / "quadruple_tank.toml",
-                          extra=["--id", "pump_wide"])
+    wide = procs.start_actuator(port, ROOT / "cases" / "quadruple_tank_actuator.toml",
+                                ROOT / "cases" / "quadruple_tank.toml", extra=["--id", "pump_wide"])
     try:
         case = tmp_path / "wide.toml"
         case.write_text(CASE.read_text().replace('id = "pump_b"', 'id = "pump_wide"'))
-        r = _controller(case, eps + [f"tcp/127.0.0.1:{port}"], tmp_path, "--designs", "robust", "--contract", "0.5")
+        r = _controller(procs, case, eps + [f"tcp/127.0.0.1:{port}"], tmp_path, "--designs", "robust", "--contract", "0.5")
     finally:
-        assert stop(wide) == 0
+        assert procs.stop(wide) == 0
     assert r.returncode == 4, r.stderr
     assert "supplier 'pump_wide' (input v2) declares an actuator with 2 input(s); the case assigns it 1" in r.stderr
 

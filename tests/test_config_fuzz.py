@@ -282,7 +282,7 @@ def _outcome(fn, path: Path) -> str:
         return "refused"
 
 
-def test_fuzzed_config_files_on_the_command_lines(workdir):
+def test_fuzzed_config_files_on_the_command_lines(procs, workdir):
     """N_CLI runs, in parallel: exit 0 with JSON, or exit 2 with one line; a file the loader
     refuses must give 2. ``serve`` only gets files its loader refuses (else it would serve)."""
     pool: dict[str, list[bytes]] = {}
@@ -319,14 +319,14 @@ def test_fuzzed_config_files_on_the_command_lines(workdir):
                               "--listen", "tcp/127.0.0.1:0"]}[command]
             runs.append((p, loads, args))
     assert len(runs) == N_CLI, f"only {len(runs)} command-line runs"
-    procs = [(p, loads, args, subprocess.Popen([sys.executable, "-m", *map(str, args)], cwd=ROOT, env=_env(),
-                                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
-             for p, loads, args in runs]
-    for p, loads, args, proc in procs:
+    started = [(p, loads, args, procs.popen([sys.executable, "-m", *map(str, args)], cwd=ROOT, env=_env(),
+                                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+               for p, loads, args in runs]
+    for p, loads, args, proc in started:
         try:
             out, err = proc.communicate(timeout=90)
         except subprocess.TimeoutExpired:
-            proc.kill()
+            procs.kill(proc)
             pytest.fail(f"{args[:2]} did not finish on {p.read_bytes()[:500]!r}")
         where = f"{' '.join(map(str, args[:2]))} on {p.name}: exit {proc.returncode}\nstderr: {err[-1500:]}\n" \
                 f"file: {p.read_bytes()[:600]!r}"
@@ -338,7 +338,7 @@ def test_fuzzed_config_files_on_the_command_lines(workdir):
         else:
             assert loads, f"a file the loader refuses was accepted: {where}"
             json.loads(out)
-    print(f"\ncommand lines: {len(procs)} runs, exit codes {sorted(proc.returncode for *_, proc in procs)}")
+    print(f"\ncommand lines: {len(started)} runs, exit codes {sorted(proc.returncode for *_, proc in started)}")
 
 
 # ------------------------------------------- regressions: bugs this file found (fixed)
@@ -363,11 +363,11 @@ def test_regression_huge_integer_in_config(tmp_path, loader, src, pattern):
         loader(_write(tmp_path, text, "huge.toml"))
 
 
-def test_regression_huge_integer_on_the_command_line(tmp_path):
+def test_regression_huge_integer_on_the_command_line(procs, tmp_path):
     p = _write(tmp_path, re.sub(r"^u_max = \[0\.5\]", f"u_max = [{HUGE_INT}]", ACT_TEXT, flags=re.M), "huge.toml")
-    r = subprocess.run([sys.executable, "-m", "actuator_node", "error-sets", "--actuator", str(p), "--plant",
-                        str(CASE), "--ts", "0.3", "--du-max", "0.005"], cwd=ROOT, env=_env(),
-                       capture_output=True, text=True, timeout=60)
+    r = procs.run([sys.executable, "-m", "actuator_node", "error-sets", "--actuator", str(p), "--plant",
+                   str(CASE), "--ts", "0.3", "--du-max", "0.005"], cwd=ROOT, env=_env(),
+                  capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "Traceback" not in r.stderr and len(r.stderr.splitlines()) == 1, r.stderr[-500:]
 
 

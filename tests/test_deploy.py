@@ -193,7 +193,7 @@ def test_app_service_builds_the_image(services, name):
 
 @pytest.mark.parametrize("name, executable, subcommand",
                          [("actuator", "actuator-node", "serve"), ("controller", "controller-node", "run")])
-def test_command_is_a_real_cli_invocation(services, name, executable, subcommand):
+def test_command_is_a_real_cli_invocation(procs, services, name, executable, subcommand):
     cmd = services[name]["command"]
     assert isinstance(cmd, list) and all(isinstance(a, str) for a in cmd), "exec form: a list of strings"
     assert cmd[0] == executable and cmd[1] == subcommand
@@ -203,8 +203,8 @@ def test_command_is_a_real_cli_invocation(services, name, executable, subcommand
     assert args.command == subcommand
     # and the command line's --help for that subcommand works
     module = scripts()[executable].removesuffix(".__main__")
-    r = subprocess.run([sys.executable, "-m", module, subcommand, "--help"], cwd=ROOT, env=env(),
-                       capture_output=True, text=True, timeout=60)
+    r = procs.run([sys.executable, "-m", module, subcommand, "--help"], cwd=ROOT, env=env(),
+                  capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     assert f"usage: {executable} {subcommand}" in r.stdout
     # each flag spelled out in full (argparse would also take an abbreviation)
@@ -312,9 +312,9 @@ def test_dockerfile_installs_the_package_on_python_311_or_later():
     assert user and user[-1] not in ("root", "0")
 
 
-def test_image_default_command_works():
-    r = subprocess.run([sys.executable, "-m", "actuator_node", "--help"], cwd=ROOT, env=env(),
-                       capture_output=True, text=True, timeout=60)
+def test_image_default_command_works(procs):
+    r = procs.run([sys.executable, "-m", "actuator_node", "--help"], cwd=ROOT, env=env(),
+                  capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and "usage: actuator-node" in r.stdout, r.stderr
 
 
@@ -356,7 +356,7 @@ def _host_command(service: dict, out_dir: Path, router_endpoint: str) -> list[st
     return [sys.executable, "-m", module, *args, "--connect", router_endpoint]
 
 
-def test_compose_run_rehearsed_with_the_deploy_configs(services, tmp_path):
+def test_compose_run_rehearsed_with_the_deploy_configs(procs, services, tmp_path):
     """Router from deploy/router.json5, the nodes as clients from their configs, the exact
     compose commands. The actuator starts before the router listens (compose gives no readiness
     order), so its config's connect retry is exercised too."""
@@ -366,7 +366,7 @@ def test_compose_run_rehearsed_with_the_deploy_configs(services, tmp_path):
     act_cmd = _host_command(services["actuator"], out, endpoint)
     ctl_cmd = _host_command(services["controller"], out, endpoint)
 
-    act = subprocess.Popen(act_cmd, cwd=ROOT, env=env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    act = procs.popen(act_cmd, cwd=ROOT, env=env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines: list[str] = []
     serving = threading.Event()
 
@@ -386,7 +386,7 @@ def test_compose_run_rehearsed_with_the_deploy_configs(services, tmp_path):
         router = zenoh.open(cfg)
         assert serving.wait(30), "actuator-node did not connect to the router:\n" + "".join(lines)[-2000:]
 
-        r = subprocess.run(ctl_cmd, cwd=ROOT, env=env(), capture_output=True, text=True, timeout=120)
+        r = procs.run(ctl_cmd, cwd=ROOT, env=env(), capture_output=True, text=True, timeout=120)
         assert r.returncode == 0, r.stderr[-2000:]
         doc = json.loads((out / "summary.json").read_text())
         case = tomllib.loads((ROOT / option(services["controller"]["command"], "--plant")).read_text())

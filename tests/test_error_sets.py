@@ -16,7 +16,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import subprocess
 import sys
 
 import numpy as np
@@ -509,32 +508,32 @@ def test_random_non_unit_gain_mimo_tight_and_valid(seed):
 
 # ------------------------------------------------------------------ the command line (issues 7.2, 7.5)
 
-def _cli(*args):
+def _cli(procs, *args):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    return subprocess.run([sys.executable, "-m", "actuator_node", *map(str, args)], cwd=ROOT, env=env,
-                          capture_output=True, text=True, timeout=120)
+    return procs.run([sys.executable, "-m", "actuator_node", *map(str, args)], cwd=ROOT, env=env,
+                     capture_output=True, text=True, timeout=120)
 
 
-def test_cli_prints_horizon_and_declared_gain(tmp_path):
-    r = _cli("error-sets", "--actuator", _pump_file(tmp_path), "--plant", CASE, "--ts", 0.3, "--du-max", 0.01)
+def test_cli_prints_horizon_and_declared_gain(procs, tmp_path):
+    r = _cli(procs, "error-sets", "--actuator", _pump_file(tmp_path), "--plant", CASE, "--ts", 0.3, "--du-max", 0.01)
     assert r.returncode == 0, r.stderr
     doc = json.loads(r.stdout)
     assert doc["dc_gain"] == [2.5] and doc["horizon"] >= 1
-    r = _cli("error-sets", "--actuator", ACTUATOR, "--plant", CASE, "--ts", 0.3, "--du-max", 0.005236)
+    r = _cli(procs, "error-sets", "--actuator", ACTUATOR, "--plant", CASE, "--ts", 0.3, "--du-max", 0.005236)
     doc = json.loads(r.stdout)
     assert doc["horizon"] == 42 and "dc_gain" not in doc
 
 
-def test_run_command_pins_blas_to_one_thread():
+def test_run_command_pins_blas_to_one_thread(procs):
     """Both command lines start through protocol.cli.run_command, which limits numpy's and scipy's
     OpenBLAS to one thread (checked in a fresh process: the limit is process-wide)."""
     code = ("import json; from threadpoolctl import threadpool_info; from protocol.cli import run_command; "
             "run_command('t', lambda: print(json.dumps([(i['internal_api'], i['num_threads']) "
             "for i in threadpool_info()])) or 0)")
-    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)),
-                       capture_output=True, text=True, timeout=120)
+    r = procs.run([sys.executable, "-c", code], cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)),
+                  capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     pools = json.loads(r.stdout)
     assert pools and all(n == 1 for _, n in pools), pools   # here: numpy's and scipy's OpenBLAS
-    help_text = _cli("--help").stdout
+    help_text = _cli(procs, "--help").stdout
     assert "BLAS" in help_text and "one thread" in help_text

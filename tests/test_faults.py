@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from casestudy.demo import free_port, start_actuator, stop
+from casestudy.demo import free_port
 from controller_node.monitor import ContractMonitor
 from controller_node.negotiation import negotiate
 from controller_node.plant import load_case
@@ -26,7 +26,7 @@ from protocol import Command, ContractAck, Keys, LoopStart, PlantState, decode, 
 from protocol.auth import command_tag, new_session_key, request_tag, state_tag, tag_ok
 from protocol.session import make_config
 
-from helpers import ACTUATOR, CASE, ROOT, ControllerSession, actuator, controller, wait_alive, zenoh_session  # noqa: F401
+from helpers import ACTUATOR, CASE, ROOT, ControllerSession, actuator, wait_alive, zenoh_session  # noqa: F401
 from helpers import ask as ask_bytes, genuine_state
 
 KEYS = Keys()
@@ -103,12 +103,12 @@ def test_actuator_fault_during_negotiation_times_out_with_retries(actuator, how)
         s.close()
 
 
-def test_controller_process_exits_clearly_when_actuator_freezes(actuator, tmp_path):
+def test_controller_process_exits_clearly_when_actuator_freezes(procs, actuator, tmp_path):
     proc, port = actuator()
     obs = zenoh_session(port)
     seen = threading.Event()
     sub = obs.liveliness().declare_subscriber(KEYS.any_controller_liveliness, lambda s: seen.set())
-    ctl = controller(port, tmp_path, "--timeout", "0.4", "--retries", "1", "--wait", "5")
+    ctl = procs.controller(port, tmp_path, "--timeout", "0.4", "--retries", "1", "--wait", "5")
     try:
         assert seen.wait(20), "controller never declared its liveliness token"
         os.kill(proc.pid, signal.SIGSTOP)
@@ -124,11 +124,11 @@ def test_controller_process_exits_clearly_when_actuator_freezes(actuator, tmp_pa
 
 # --- closed-loop faults (real-time bench: a loop lasts 10 s of wall clock) ---------------------
 
-def test_actuator_killed_during_closed_loop(actuator, tmp_path):
+def test_actuator_killed_during_closed_loop(procs, actuator, tmp_path):
     proc, port = actuator("--realtime")
     obs = zenoh_session(port)
     states = Recorder(obs, KEYS.plant_state)
-    ctl = controller(port, tmp_path, "--designs", "nominal", "--timeout", "2", "--retries", "0")
+    ctl = procs.controller(port, tmp_path, "--designs", "nominal", "--timeout", "2", "--retries", "0")
     try:
         assert states.wait(lambda it: any(isinstance(m, PlantState) and m.k >= 3 for m in it))
         proc.kill()
@@ -145,13 +145,13 @@ def test_actuator_killed_during_closed_loop(actuator, tmp_path):
     assert any("liveliness" in e for e in doc["events"])
 
 
-def test_controller_killed_during_closed_loop(actuator, tmp_path):
+def test_controller_killed_during_closed_loop(procs, actuator, tmp_path):
     proc, port = actuator("--realtime")
     obs = zenoh_session(port)
     states = Recorder(obs, KEYS.plant_state)
     events = Recorder(obs, KEYS.events, text=True)
     tap_file = tmp_path / "controller-tap.jsonl"
-    ctl = controller(port, tmp_path, "--designs", "nominal", env={"CASCADE_WIRE_TAP": str(tap_file)})
+    ctl = procs.controller(port, tmp_path, "--designs", "nominal", env={"CASCADE_WIRE_TAP": str(tap_file)})
     try:
         assert states.wait(lambda it: any(m.k >= 3 for m in it))
         loop_id = states.items[-1].loop_id
@@ -417,36 +417,37 @@ def test_controller_never_computes_on_a_stale_state():
 
 # --- restart -------------------------------------------------------------------------------------
 
-def test_restart_resumes_the_same_contract_or_refuses_loudly(actuator, tmp_path):
+def test_restart_resumes_the_same_contract_or_refuses_loudly(procs, actuator, tmp_path):
     a_dir, c_dir = tmp_path / "actuator", tmp_path / "controller"
     proc, port = actuator("--state-dir", str(a_dir))
     args = ("--designs", "robust", "--contract-deg", "0.3", "--state-dir", str(c_dir))
-    r = controller(port, tmp_path / "r1", *args)
+    r = procs.controller(port, tmp_path / "r1", *args)
     out, err = r.communicate(timeout=120)
     assert r.returncode == 0, err
     stored_a = json.loads((a_dir / "contract.json").read_text())
     stored_c = json.loads((c_dir / "contract.json").read_text())
     assert stored_a["contract_id"] == stored_c["contract_id"]
     # the actuator restarts (same state dir): both sides resume the same contract
-    assert stop(proc) == 0
+    assert procs.stop(proc) == 0
     proc2, port2 = actuator("--state-dir", str(a_dir))
-    r = controller(port2, tmp_path / "r2", *args)
+    r = procs.controller(port2, tmp_path / "r2", *args)
     out, err = r.communicate(timeout=120)
     assert r.returncode == 0, err
     doc = json.loads((tmp_path / "r2" / "summary.json").read_text())
     assert any("resumed contract" in e for e in doc["events"])
     assert doc["runs"][0]["violations"] == 0 and doc["runs"][0]["negotiation_rounds"] == 1
     # an actuator that lost its state: the controller refuses, loudly
-    assert stop(proc2) == 0
+    assert procs.stop(proc2) == 0
     _, port3 = actuator("--state-dir", str(tmp_path / "fresh"))
-    r = controller(port3, tmp_path / "r3", *args)
+    r = procs.controller(port3, tmp_path / "r3", *args)
     out, err = r.communicate(timeout=120)
     assert r.returncode == 4 and "holds none" in err and "contract.json" in err
     # an actuator that holds a different contract: refused as well
     other = tmp_path / "other"
-    r = controller(port3, tmp_path / "r4", "--designs", "robust", "--contract-deg", "0.2", "--state-dir", str(other))
+    r = procs.controller(port3, tmp_path / "r4", "--designs", "robust", "--contract-deg", "0.2",
+                         "--state-dir", str(other))
     assert r.wait(120) == 0
-    r = controller(port3, tmp_path / "r5", *args)
+    r = procs.controller(port3, tmp_path / "r5", *args)
     out, err = r.communicate(timeout=120)
     assert r.returncode == 4 and "holds" in err and "refusing" in err
 
@@ -522,15 +523,15 @@ def test_actuator_rejects_or_clamps_commands_that_breach_the_contract(actuator, 
         s.close()
 
 
-def test_controller_flags_an_actuator_slower_than_declared(tmp_path):
+def test_controller_flags_an_actuator_slower_than_declared(procs, tmp_path):
     """The bench simulates a slower actuator than the one the error sets were declared from."""
     port = free_port()
-    proc = start_actuator(port, ACTUATOR, CASE, extra=["--bench-actuator", str(SLOW)])
+    proc = procs.start_actuator(port, ACTUATOR, CASE, extra=["--bench-actuator", str(SLOW)])
     try:
-        r = controller(port, tmp_path, "--designs", "robust", "--contract-deg", "0.3")
+        r = procs.controller(port, tmp_path, "--designs", "robust", "--contract-deg", "0.3")
         out, err = r.communicate(timeout=120)
     finally:
-        assert stop(proc) == 0
+        assert procs.stop(proc) == 0
     assert r.returncode == 0, err
     doc = json.loads((tmp_path / "summary.json").read_text())
     mon = doc["runs"][0]["contract_monitor"]
@@ -539,14 +540,14 @@ def test_controller_flags_an_actuator_slower_than_declared(tmp_path):
     assert "breached the contract" in err
 
 
-def test_controller_monitor_is_quiet_when_the_contract_holds(tmp_path):
+def test_controller_monitor_is_quiet_when_the_contract_holds(procs, tmp_path):
     port = free_port()
-    proc = start_actuator(port, ACTUATOR, CASE)
+    proc = procs.start_actuator(port, ACTUATOR, CASE)
     try:
-        r = controller(port, tmp_path, "--designs", "robust", "--contract-deg", "0.5")
+        r = procs.controller(port, tmp_path, "--designs", "robust", "--contract-deg", "0.5")
         out, err = r.communicate(timeout=120)
     finally:
-        assert stop(proc) == 0
+        assert procs.stop(proc) == 0
     assert r.returncode == 0, err
     mon = json.loads((tmp_path / "summary.json").read_text())["runs"][0]["contract_monitor"]
     assert mon["breaches"] == 0 and 0.5 < mon["worst_ratio"] <= 1.0

@@ -81,7 +81,7 @@ from actuator_node.error_sets import error_sets
 from actuator_node.model import load_actuator
 from actuator_node.service import LOOP_IDLE_SECONDS, LOOPS_KEPT, SESSIONS_KEPT
 from actuator_node.switching import switch_bounds
-from casestudy.demo import free_port, start_actuator, stop
+from casestudy.demo import free_port
 from protocol import (
     MESSAGE_TYPES, ActuatorDeclaration, BenchReport, Command, ContractAck, ContractAcceptance, ErrorCode,
     ErrorReply, ErrorSetReply, ErrorSetRequest, Keys, LoopStart, PlantState, ProtocolError, SwitchBoundsReply,
@@ -94,7 +94,7 @@ from protocol.messages import (
     DEFAULT_CONTROLLER_ID, ID_PATTERN, MAX_INDEX, MAX_SWITCH_STEPS, MAX_TEXT_LENGTH, ContractQuery,
 )
 
-from helpers import ACTUATOR, CASE, controller, genuine_state, wait_alive, zenoh_session
+from helpers import ACTUATOR, CASE, genuine_state, wait_alive, zenoh_session
 
 KEYS = Keys()
 TIMEOUT = 5.0            # per query, as the controller uses it (and for every valid request here)
@@ -365,17 +365,17 @@ def payloads(templates: list[dict], pack=_pack):
 # --------------------------------------------------------------------------------- helpers
 
 @pytest.fixture(scope="module")
-def node():
+def node(module_procs):
     """A real actuator node; at the end it must stop on SIGTERM with status 0 and no traceback."""
     port = free_port()
-    proc = start_actuator(port, ACTUATOR, CASE)
+    proc = module_procs.start_actuator(port, ACTUATOR, CASE)
     err: list[str] = []
     threading.Thread(target=lambda: err.extend(proc.stderr), daemon=True).start()   # never let the pipe fill
     s = zenoh_session(port)
     wait_alive(s, KEYS.liveliness)
     yield proc, s, port
     s.close()
-    status = stop(proc)
+    status = module_procs.stop(proc)
     time.sleep(0.2)
     text = "".join(err)
     assert status == 0, f"actuator-node exited with {status}: {text[-2000:]}"
@@ -1407,8 +1407,8 @@ def test_fuzz_command_subscriber(node, oracle):
 
 # --------------------------------------------------------------------------- controller node
 
-def _controller(port: int, out) -> subprocess.Popen:
-    return controller(port, out, "--designs", "nominal", "--wait", "30")
+def _controller(procs, port: int, out) -> subprocess.Popen:
+    return procs.controller(port, out, "--designs", "nominal", "--wait", "30")
 
 
 def _nominal_run(proc: subprocess.Popen, out) -> dict:
@@ -1424,9 +1424,9 @@ COMPARED = ("violations", "max_constraint_ratio", "intersample_max_ratio", "max_
             "bench_contract_breaches", "bench_foreign_commands")
 
 
-def test_fuzz_controller_subscribers(node, tmp_path):
+def test_fuzz_controller_subscribers(procs, node, tmp_path):
     proc, s, port = node
-    clean = _nominal_run(_controller(port, tmp_path / "clean"), tmp_path / "clean")
+    clean = _nominal_run(_controller(procs, port, tmp_path / "clean"), tmp_path / "clean")
     assert clean["violations"] == 2 and clean["max_equilibrium_yaw_rate"] == pytest.approx(0.2852, rel=1e-3)
     assert clean["forged_states_dropped"] == 0 and clean["bench_foreign_commands"] == 0
 
@@ -1514,7 +1514,7 @@ def test_fuzz_controller_subscribers(node, tmp_path):
                         forged.append(time.monotonic())
                     time.sleep(0.0005)
 
-        ctl = _controller(port, out)
+        ctl = _controller(procs, port, out)
         flooder = threading.Thread(target=flood, daemon=True)
         flooder.start()
         try:
@@ -1578,11 +1578,11 @@ def _get_one(session, key, payload, timeout=TIMEOUT):
     return replies, time.perf_counter() - t0
 
 
-def test_regression_overflowing_requests_do_not_starve_valid_ones():
+def test_regression_overflowing_requests_do_not_starve_valid_ones(procs):
     """Fixed: an overflowing channel is refused at once (the exponential is checked), not after a
     horizon loop of ~1.5 s, so a burst of them cannot make a valid request time out."""
     port = free_port()
-    proc = start_actuator(port, ACTUATOR, CASE)
+    proc = procs.start_actuator(port, ACTUATOR, CASE)
     s = zenoh_session(port)
     try:
         wait_alive(s, KEYS.liveliness)

@@ -213,26 +213,25 @@ def test_intersample_bounds_over_zenoh_match_the_model_and_refuse_bad_requests(a
         s2.close()
 
 
-def test_intersample_design_over_zenoh_two_processes(tmp_path):
+def test_intersample_design_over_zenoh_two_processes(procs, tmp_path):
     """``controller-node run --designs robust-intersample`` against a real actuator process: the
     bounds cross the wire, the contract is accepted with the reply's issuer tag, and the truth
     (the actuator's bench) stays within every limit between samples."""
     import json
-    import subprocess
     import sys
 
-    from casestudy.demo import _env, free_port, start_actuator, stop
+    from casestudy.demo import _env, free_port
 
     case, act = ROOT / "cases" / "servo.toml", ROOT / "cases" / "servo_actuator.toml"
     port = free_port()
-    proc = start_actuator(port, act, case, extra=["--id", "servo"])
+    proc = procs.start_actuator(port, act, case, extra=["--id", "servo"])
     try:
-        r = subprocess.run([sys.executable, "-m", "controller_node", "run", "--plant", str(case), "--connect",
-                            f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0", "--out", str(tmp_path),
-                            "--id", "servo", "--designs", "robust-intersample", "--contract", "10"],
-                           env=_env(), capture_output=True, text=True, timeout=240)
+        r = procs.run([sys.executable, "-m", "controller_node", "run", "--plant", str(case), "--connect",
+                       f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0", "--out", str(tmp_path),
+                       "--id", "servo", "--designs", "robust-intersample", "--contract", "10"],
+                      env=_env(), capture_output=True, text=True, timeout=240)
     finally:
-        assert stop(proc) == 0
+        assert procs.stop(proc) == 0
     assert r.returncode == 0, r.stderr
     (run,) = json.loads((tmp_path / "summary.json").read_text())["runs"]
     assert run["design"] == "robust-intersample" and run["intersample_guarantee"] is True

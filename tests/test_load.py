@@ -193,22 +193,22 @@ def _stderr(w: subprocess.Popen) -> str:
     return w.stderr.read()[-2000:]
 
 
-def test_twenty_sessions_negotiate_at_once():
+def test_twenty_sessions_negotiate_at_once(procs):
     from actuator_node.error_sets import error_sets
     from actuator_node.model import load_actuator
-    from casestudy.demo import _env, free_port, start_actuator, stop
+    from casestudy.demo import _env, free_port
     from controller_node.plant import load_case
 
     case = load_case(CASE)
     act = load_actuator(ACTUATOR)
     specs = [session_spec(i) for i in range(PROCESSES * SESSIONS_PER_PROCESS)]
     port = free_port()
-    proc = start_actuator(port, ACTUATOR, CASE)
+    proc = procs.start_actuator(port, ACTUATOR, CASE)
     workers = []
     try:
         for p in range(PROCESSES):
             chunk = specs[p * SESSIONS_PER_PROCESS:(p + 1) * SESSIONS_PER_PROCESS]
-            workers.append(subprocess.Popen(
+            workers.append(procs.popen(
                 [sys.executable, __file__, "--worker", "--port", str(port), "--specs", json.dumps(chunk)],
                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env()))
         for w in workers:
@@ -272,11 +272,11 @@ def test_twenty_sessions_negotiate_at_once():
             if w.poll() is None:
                 w.kill()
                 w.wait(5)
-        status = stop(proc)
+        status = procs.stop(proc)
     assert status == 0, f"actuator-node did not stop cleanly on SIGTERM (status {status})"
 
 
-def test_accept_survives_other_sessions_queries():
+def test_accept_survives_other_sessions_queries(procs):
     """A contract can still be accepted after another session made many requests meanwhile.
 
     Under load this happens when fast controllers have their contracts and go on querying while a
@@ -286,7 +286,7 @@ def test_accept_survives_other_sessions_queries():
     """
     import zenoh
 
-    from casestudy.demo import free_port, start_actuator, stop
+    from casestudy.demo import free_port
     from controller_node.negotiation import negotiate
     from controller_node.plant import load_case
     from controller_node.remote import ZenohActuatorPort
@@ -296,7 +296,7 @@ def test_accept_survives_other_sessions_queries():
     case = load_case(CASE)
     model = case.plant.sampled(case.ts).incremental()
     port = free_port()
-    proc = start_actuator(port, ACTUATOR, CASE)
+    proc = procs.start_actuator(port, ACTUATOR, CASE)
     sessions = []
     try:
         for _ in range(2):
@@ -311,7 +311,7 @@ def test_accept_survives_other_sessions_queries():
     finally:
         for s in sessions:
             s.close()
-        assert stop(proc) == 0
+        assert procs.stop(proc) == 0
 
 
 if __name__ == "__main__" and "--worker" in sys.argv:

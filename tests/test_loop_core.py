@@ -4,7 +4,6 @@ ZenohBench(loop_cpu=N), controller-node run --loop-cpu N)."""
 from __future__ import annotations
 
 import os
-import subprocess
 import sys
 import threading
 
@@ -43,10 +42,10 @@ def test_checked_loop_cpu_takes_a_cpu_of_this_process_and_says_what_is_wrong():
 
 
 @needs_two
-def test_checked_loop_cpu_refuses_a_process_on_one_cpu():
+def test_checked_loop_cpu_refuses_a_process_on_one_cpu(procs):
     code = ("import os; os.sched_setaffinity(0, {%d}); from controller_node.loop_core import checked_loop_cpu\n"
             "try:\n    checked_loop_cpu(%d, 0.005)\nexcept ValueError as e:\n    print(e)" % (CPUS[0], CPUS[0]))
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60)
+    out = procs.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert "may run on one CPU only" in out.stdout, out.stdout + out.stderr
 
 
@@ -117,10 +116,10 @@ def test_loop_core_refuses_a_thread_that_may_not_run_on_its_cpu():
     assert os.sched_getaffinity(0) == set(CPUS)       # nothing was changed for the others
 
 
-def _run(*args):
-    return subprocess.run([sys.executable, "-m", "controller_node", "run", "--plant", "cases/vehicle_steering.toml",
-                           "--wait", "0.1", "--out", os.devnull, *args],
-                          capture_output=True, text=True, cwd=ROOT, timeout=60)
+def _run(procs, *args):
+    return procs.run([sys.executable, "-m", "controller_node", "run", "--plant", "cases/vehicle_steering.toml",
+                      "--wait", "0.1", "--out", os.devnull, *args],
+                     capture_output=True, text=True, cwd=ROOT, timeout=60)
 
 
 @pytest.mark.parametrize("args, needle", [
@@ -129,11 +128,11 @@ def _run(*args):
     (["--loop-cpu", "4096"], "--loop-cpu 4096: not among the CPUs"),
     (["--loop-cpu", "0", "--busy-poll-ms", "0"], "--loop-cpu needs busy polling"),
 ])
-def test_loop_cpu_flag_is_checked_before_anything_runs(args, needle):
+def test_loop_cpu_flag_is_checked_before_anything_runs(procs, args, needle):
     """A bad --loop-cpu is one line on stderr and status 2, before any session opens."""
     if len(CPUS) < 2 and needle.startswith("--loop-cpu "):
         pytest.skip("needs two CPUs: on one, the CLI refuses --loop-cpu for that first")
-    out = _run(*args)
+    out = _run(procs, *args)
     assert out.returncode == 2, out
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0], out.stderr

@@ -4,14 +4,13 @@ serving; a controller without an actuator waits and exits clearly. No mocks of Z
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 
 import msgpack
 import numpy as np
 import pytest
 
-from casestudy.demo import _env, free_port, start_actuator, stop
+from casestudy.demo import _env, free_port
 from protocol import (
     Command, ErrorSetReply, ErrorSetRequest, Keys, LoopStart, PlantState, decode, encode,
 )
@@ -23,14 +22,14 @@ KEYS = Keys()
 
 
 @pytest.fixture(scope="module")
-def node():
+def node(module_procs):
     port = free_port()
-    proc = start_actuator(port, ACTUATOR, CASE)
+    proc = module_procs.start_actuator(port, ACTUATOR, CASE)
     s = zenoh_session(port)
     wait_alive(s, KEYS.liveliness)
     yield proc, s, port
     s.close()
-    assert stop(proc) == 0, "actuator-node did not stop cleanly on SIGTERM"
+    assert module_procs.stop(proc) == 0, "actuator-node did not stop cleanly on SIGTERM"
 
 
 def good_request(**over) -> dict:
@@ -129,12 +128,12 @@ def test_bad_commands_are_dropped_and_bench_keeps_stepping(node):
     assert proc.poll() is None
 
 
-def test_controller_without_actuator_waits_then_exits_clearly(tmp_path):
+def test_controller_without_actuator_waits_then_exits_clearly(procs, tmp_path):
     port = free_port()
-    r = subprocess.run([sys.executable, "-m", "controller_node", "run", "--plant", str(CASE),
-                        "--connect", f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0",
-                        "--wait", "1.5", "--out", str(tmp_path)],
-                       env=_env(), capture_output=True, text=True, timeout=60)
+    r = procs.run([sys.executable, "-m", "controller_node", "run", "--plant", str(CASE),
+                   "--connect", f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0",
+                   "--wait", "1.5", "--out", str(tmp_path)],
+                  env=_env(), capture_output=True, text=True, timeout=60)
     assert r.returncode == 3
     err = r.stderr.strip().splitlines()
     # a progress line says what it waits for; the last line is the one error line
@@ -143,13 +142,13 @@ def test_controller_without_actuator_waits_then_exits_clearly(tmp_path):
     assert not (tmp_path / "summary.json").exists()
 
 
-def test_controller_run_over_zenoh_nominal(node, tmp_path):
+def test_controller_run_over_zenoh_nominal(procs, node, tmp_path):
     """controller-node run against the live node: same numbers as the in-process reproduction."""
     proc, _, port = node
-    r = subprocess.run([sys.executable, "-m", "controller_node", "run", "--plant", str(CASE),
-                        "--connect", f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0",
-                        "--designs", "nominal", "--out", str(tmp_path)],
-                       env=_env(), capture_output=True, text=True, timeout=120)
+    r = procs.run([sys.executable, "-m", "controller_node", "run", "--plant", str(CASE),
+                   "--connect", f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0",
+                   "--designs", "nominal", "--out", str(tmp_path)],
+                  env=_env(), capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     doc = json.loads((tmp_path / "summary.json").read_text())
     assert doc["transport"] == "zenoh"
@@ -160,21 +159,21 @@ def test_controller_run_over_zenoh_nominal(node, tmp_path):
         assert (tmp_path / f).exists()
 
 
-def test_realtime_bench_runs_a_full_loop_on_the_wall_clock(tmp_path):
+def test_realtime_bench_runs_a_full_loop_on_the_wall_clock(procs, tmp_path):
     """--realtime: the bench advances every T_s on its own clock; the loop still meets the contract."""
     import time
 
     port = free_port()
-    act = start_actuator(port, ACTUATOR, CASE, extra=["--realtime"])
+    act = procs.start_actuator(port, ACTUATOR, CASE, extra=["--realtime"])
     try:
         t0 = time.monotonic()
-        r = subprocess.run([sys.executable, "-m", "controller_node", "run", "--plant", str(CASE),
-                            "--connect", f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0",
-                            "--designs", "robust", "--contract-deg", "0.5", "--out", str(tmp_path)],
-                           env=_env(), capture_output=True, text=True, timeout=120)
+        r = procs.run([sys.executable, "-m", "controller_node", "run", "--plant", str(CASE),
+                       "--connect", f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0",
+                       "--designs", "robust", "--contract-deg", "0.5", "--out", str(tmp_path)],
+                      env=_env(), capture_output=True, text=True, timeout=120)
         wall = time.monotonic() - t0
     finally:
-        assert stop(act) == 0
+        assert procs.stop(act) == 0
     assert r.returncode == 0, r.stderr
     (run,) = json.loads((tmp_path / "summary.json").read_text())["runs"]
     assert run["violations"] == 0 and run["contract_monitor"]["breaches"] == 0

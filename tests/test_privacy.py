@@ -12,7 +12,6 @@ from __future__ import annotations
 import ast
 import json
 import struct
-import subprocess
 import sys
 import time
 
@@ -23,7 +22,7 @@ from scipy.linalg import expm
 
 from actuator_node.bench import Bench, load_plant_truth
 from actuator_node.model import load_actuator
-from casestudy.demo import _env, free_port, start_actuator, stop
+from casestudy.demo import _env, free_port
 from protocol import Keys
 
 from helpers import ACTUATOR, CASE, ROOT, zenoh_session
@@ -54,24 +53,25 @@ def unpack(payload: bytes):
 
 
 @pytest.fixture(scope="module")
-def recorded(tmp_path_factory):
+def recorded(module_procs, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("privacy")
     tap_a, tap_c = tmp / "tap_actuator.jsonl", tmp / "tap_controller.jsonl"
     port = free_port()
-    act = start_actuator(port, ACTUATOR, CASE, env={**_env(), "CASCADE_WIRE_TAP": str(tap_a)})
+    act = module_procs.start_actuator(port, ACTUATOR, CASE, env={**_env(), "CASCADE_WIRE_TAP": str(tap_a)})
     observed: list[tuple[str, bytes]] = []
     obs = zenoh_session(port)
     sub = obs.declare_subscriber("**", lambda s: observed.append((str(s.key_expr), s.payload.to_bytes())))
     try:
-        r = subprocess.run([sys.executable, "-m", "controller_node", "run", "--plant", str(CASE),
-                            "--connect", f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0",
-                            "--out", str(tmp / "results")],
-                           env={**_env(), "CASCADE_WIRE_TAP": str(tap_c)}, capture_output=True, text=True, timeout=180)
+        r = module_procs.run([sys.executable, "-m", "controller_node", "run", "--plant", str(CASE),
+                              "--connect", f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0",
+                              "--out", str(tmp / "results")],
+                             env={**_env(), "CASCADE_WIRE_TAP": str(tap_c)}, capture_output=True, text=True,
+                             timeout=180)
         time.sleep(0.3)
     finally:
         sub.undeclare()
         obs.close()
-        status = stop(act)
+        status = module_procs.stop(act)
     assert r.returncode == 0, r.stderr
     assert status == 0
     taps = [json.loads(line) for f in (tap_a, tap_c) for line in f.read_text().splitlines()]
@@ -211,14 +211,14 @@ sys.exit(rc)
 """
 
 
-def test_controller_runs_with_actuator_node_not_importable(tmp_path):
+def test_controller_runs_with_actuator_node_not_importable(procs, tmp_path):
     port = free_port()
-    act = start_actuator(port, ACTUATOR, CASE)
+    act = procs.start_actuator(port, ACTUATOR, CASE)
     try:
-        r = subprocess.run([sys.executable, "-c", BLOCK, "run", "--plant", str(CASE), "--connect",
-                            f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0", "--designs", "nominal",
-                            "--out", str(tmp_path)], env=_env(), capture_output=True, text=True, timeout=120)
+        r = procs.run([sys.executable, "-c", BLOCK, "run", "--plant", str(CASE), "--connect",
+                       f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0", "--designs", "nominal",
+                       "--out", str(tmp_path)], env=_env(), capture_output=True, text=True, timeout=120)
     finally:
-        assert stop(act) == 0
+        assert procs.stop(act) == 0
     assert r.returncode == 0, r.stderr
     assert json.loads((tmp_path / "summary.json").read_text())["transport"] == "zenoh"

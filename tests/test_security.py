@@ -77,13 +77,13 @@ def every_query() -> dict[str, bytes | None]:
 
 
 @pytest.fixture(scope="module")
-def pki(tmp_path_factory):
+def pki(module_procs, tmp_path_factory):
     """``ca/``: the deployment's CA and identities; ``other-ca/``: an unrelated CA."""
     if th.OPENSSL_MISSING:
         pytest.skip(th.OPENSSL_MISSING)
     base = tmp_path_factory.mktemp("pki")
-    th.make_certs(base / "ca", "actuator", "controller", "intruder")
-    th.make_certs(base / "other-ca", "actuator", "controller")
+    th.make_certs(module_procs, base / "ca", "actuator", "controller", "intruder")
+    th.make_certs(module_procs, base / "other-ca", "actuator", "controller")
     return base
 
 
@@ -93,14 +93,14 @@ def compose():
 
 
 @pytest.fixture(scope="module")
-def actuator(pki, compose, tmp_path_factory):
+def actuator(module_procs, pki, compose, tmp_path_factory):
     """``actuator-node serve`` as the TLS compose file runs it, on tls/127.0.0.1:<free port>."""
     work = tmp_path_factory.mktemp("actuator")
     port = free_port()
     cmd = th.rehearse("actuator", compose["services"]["actuator"], pki / "ca", work)
     cmd += ["--listen", f"tls/127.0.0.1:{port}"]
     err = open(work / "stderr.txt", "w")
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=err, text=True, env=_env())
+    proc = module_procs.popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=err, text=True, env=_env())
     ready = threading.Event()
     threading.Thread(target=lambda: [ready.set() for line in proc.stdout if "serving" in line], daemon=True).start()
     if not ready.wait(30):
@@ -179,7 +179,7 @@ def test_controller_identity_gets_the_declaration_and_error_sets(actuator, contr
         np.testing.assert_allclose(rep.W_u, [0.0041], rtol=0.03)
 
 
-def test_controller_node_runs_over_tls_and_an_intruder_sees_none_of_it(pki, actuator, controller_config, compose,
+def test_controller_node_runs_over_tls_and_an_intruder_sees_none_of_it(procs, pki, actuator, controller_config, compose,
                                                                        tmp_path):
     """A whole ``controller-node run`` (compose command, nominal design only), while a peer with
     CN=intruder subscribes to everything and a second controller-identity session to the states."""
@@ -201,7 +201,7 @@ def test_controller_node_runs_over_tls_and_an_intruder_sees_none_of_it(pki, actu
                 intruder.liveliness().declare_subscriber(KEYS.all, count("intruder-liveliness")),
                 watcher.declare_subscriber(KEYS.plant_state, count("controller"))]
         time.sleep(0.3)   # let the declarations reach the actuator
-        done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120, env=_env())
+        done = procs.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120, env=_env())
         time.sleep(0.3)
         for sub in subs:
             sub.undeclare()
@@ -412,21 +412,21 @@ def test_compose_tls_file_matches_the_configs_and_the_command_lines(compose):
     assert services["actuator"]["ports"] == [f"127.0.0.1:{port}:{port}"]
 
 
-def test_make_certs_gives_the_identities_the_configs_expect(pki):
+def test_make_certs_gives_the_identities_the_configs_expect(procs, pki):
     for name in ("actuator", "controller", "intruder"):
-        subject, san = th.cert_subject_and_san(pki / "ca" / f"{name}.pem")
+        subject, san = th.cert_subject_and_san(procs, pki / "ca" / f"{name}.pem")
         assert subject == f"CN = {name}"
         # "actuator" is the compose service name the controller connects to
         assert f"DNS:{name}" in san and "DNS:localhost" in san and "IP Address:127.0.0.1" in san
         assert (pki / "ca" / f"{name}.key").stat().st_mode & 0o077 == 0, "private key readable by others"
-    ok = subprocess.run(["openssl", "verify", "-CAfile", str(pki / "ca" / "ca.pem"), str(pki / "other-ca" / "controller.pem")],
-                        capture_output=True, text=True)
+    ok = procs.run(["openssl", "verify", "-CAfile", str(pki / "ca" / "ca.pem"), str(pki / "other-ca" / "controller.pem")],
+                   capture_output=True, text=True, timeout=60)
     assert ok.returncode != 0, "the second CA must be unrelated"
 
 
-def test_no_private_key_is_in_the_repository():
+def test_no_private_key_is_in_the_repository(procs):
     """Keys are made per test run; none is tracked (or, without git, lies outside ignored certs/)."""
-    listed = subprocess.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True) \
+    listed = procs.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True, timeout=60) \
         if shutil.which("git") and (ROOT / ".git").exists() else None
     if listed is not None and listed.returncode == 0:
         files = [ROOT / f for f in listed.stdout.decode().split("\0") if f]
@@ -439,7 +439,7 @@ def test_no_private_key_is_in_the_repository():
     assert hits == []
 
 
-def test_a_second_allowed_controller_cannot_swap_the_running_contract(pki, actuator, controller_config, compose,
+def test_a_second_allowed_controller_cannot_swap_the_running_contract(procs, pki, actuator, controller_config, compose,
                                                                       tmp_path):
     """Issue 8 under TLS: while ``controller-node run`` drives a robust 0.5 degree loop, a second
     session with a valid CN=controller certificate keeps accepting 0.1 degree contracts under its own
@@ -469,7 +469,7 @@ def test_a_second_allowed_controller_cannot_swap_the_running_contract(pki, actua
 
         t = threading.Thread(target=swap, daemon=True)
         t.start()
-        done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120, env=_env())
+        done = procs.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120, env=_env())
         stop.set()
         t.join(10)
     assert done.returncode == 0, done.stderr[-1500:]

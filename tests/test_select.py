@@ -6,13 +6,12 @@ one id)."""
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 
 import numpy as np
 import pytest
 
-from casestudy.demo import _env, free_port, start_actuator, stop
+from casestudy.demo import _env, free_port
 from controller_node.case import load_case
 from controller_node.polytope import Polytope
 from controller_node.selection import DEFAULT_WEIGHTS, Candidate, c_volume, match_declaration, rank
@@ -20,18 +19,18 @@ from protocol import ActuatorDeclaration, ContractAck, Keys, decode, encode
 from protocol.messages import ContractQuery
 from protocol.config import ConfigError
 
-from helpers import ACTUATOR, CASE, ROOT, ask, controller, wait_alive, zenoh_session
+from helpers import ACTUATOR, CASE, ROOT, ask, wait_alive, zenoh_session
 
 FAST = ROOT / "cases" / "suppliers" / "steering_fast.toml"
 SLOW = ROOT / "cases" / "suppliers" / "steering_slow.toml"
 
 
-def select(out, ports, *extra, timeout=60):
+def select(procs, out, ports, *extra, timeout=60):
     cmd = [sys.executable, "-m", "controller_node", "select", "--plant", str(CASE), "--out", str(out),
            "--listen", "tcp/127.0.0.1:0", *extra]
     for p in ports:
         cmd += ["--connect", f"tcp/127.0.0.1:{p}"]
-    return subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=timeout)
+    return procs.run(cmd, env=_env(), capture_output=True, text=True, timeout=timeout)
 
 
 # --- pure functions -----------------------------------------------------------------------------
@@ -133,19 +132,19 @@ class Peers:
 
 
 @pytest.fixture(scope="module")
-def three():
+def three(module_procs):
     """Three actuator-node processes with different models and ids."""
-    procs, ports = [], []
+    nodes, ports = [], []
     for aid, model in (("steering", ACTUATOR), ("steering-fast", FAST), ("steering-slow", SLOW)):
         port = free_port()
-        procs.append(start_actuator(port, model, CASE, extra=["--id", aid]))
+        nodes.append(module_procs.start_actuator(port, model, CASE, extra=["--id", aid]))
         ports.append(port)
     yield ports
-    for p in procs:
-        assert stop(p) == 0
+    for p in nodes:
+        assert module_procs.stop(p) == 0
 
 
-def test_select_ranks_three_suppliers_skips_bad_peers_and_agrees_the_best(three, tmp_path):
+def test_select_ranks_three_suppliers_skips_bad_peers_and_agrees_the_best(procs, three, tmp_path):
     peers = Peers()
     try:
         peers.token("ghost")                                             # a token, nobody answers
@@ -159,7 +158,7 @@ def test_select_ranks_three_suppliers_skips_bad_peers_and_agrees_the_best(three,
         peers.declaration("twin", actuator_id="twin", n_inputs=1, u_min=[-0.5], u_max=[0.5])
         peers.declaration("twin", actuator_id="twin", n_inputs=1, u_min=[-0.4], u_max=[0.4])
         ids = ["steering", "steering-fast", "steering-slow", "ghost", "twoinput", "liar", "dies", "twin"]
-        r = select(tmp_path / "out", [*three, peers.port], "--expect", *ids, "--timeout", "0.5", "--retries", "0",
+        r = select(procs, tmp_path / "out", [*three, peers.port], "--expect", *ids, "--timeout", "0.5", "--retries", "0",
                    "--contract-deg", "2", "--require-setpoint", "0.2", "--controller-id", "oem",
                    "--state-dir", str(tmp_path / "state"))
     finally:
@@ -205,24 +204,24 @@ def test_select_ranks_three_suppliers_skips_bad_peers_and_agrees_the_best(three,
     stored = json.loads((tmp_path / "state" / "contract.json").read_text())
     assert stored["contract_id"] == by["steering-fast"]["contract"]["contract_id"]
     # ... so that controller-node run on the chosen actuator resumes it, no renegotiation
-    r = controller(three[1], tmp_path / "run", "--id", "steering-fast", "--controller-id", "oem", "--designs", "robust",
-                   "--contract-deg", "2", "--state-dir", str(tmp_path / "state"))
+    r = procs.controller(three[1], tmp_path / "run", "--id", "steering-fast", "--controller-id", "oem",
+                         "--designs", "robust", "--contract-deg", "2", "--state-dir", str(tmp_path / "state"))
     _, err = r.communicate(timeout=120)
     assert r.returncode == 0, err
     run = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert any("resumed contract" in e for e in run["events"]) and run["runs"][0]["violations"] == 0
 
 
-def test_select_finds_nothing_and_says_so(tmp_path):
-    r = select(tmp_path, [free_port()], "--wait", "1")
+def test_select_finds_nothing_and_says_so(procs, tmp_path):
+    r = select(procs, tmp_path, [free_port()], "--wait", "1")
     assert r.returncode == 3 and "no actuator found under cascade/actuator/*" in r.stderr
     assert "Traceback" not in r.stderr
     doc = json.loads((tmp_path / "selection.json").read_text())
     assert doc["candidates"] == [] and doc["chosen"] is None
 
 
-def test_select_a_typo_in_an_expected_id_is_named(three, tmp_path):
-    r = select(tmp_path, three, "--expect", "steerng", "--only", "steering", "steering-fsat", "--wait", "1.5",
+def test_select_a_typo_in_an_expected_id_is_named(procs, three, tmp_path):
+    r = select(procs, tmp_path, three, "--expect", "steerng", "--only", "steering", "steering-fsat", "--wait", "1.5",
                "--no-accept")
     assert r.returncode == 0, r.stderr
     assert "expected actuator 'steerng' not found (did you mean 'steering'?)" in r.stderr
@@ -232,9 +231,9 @@ def test_select_a_typo_in_an_expected_id_is_named(three, tmp_path):
     assert doc["candidates"][0]["accepted"] is None                       # --no-accept: nothing agreed
 
 
-def test_select_bad_input_is_one_line(tmp_path):
+def test_select_bad_input_is_one_line(procs, tmp_path):
     for extra, what in ((["--weights", "0", "0", "0"], "--weights"), (["--contract", "1", "2"], "--contract"),
                         (["--controller-id", "a/b"], "controller_id"), (["--expect", "x*"], "--expect")):
-        r = select(tmp_path, [free_port()], "--wait", "0.5", *extra)
+        r = select(procs, tmp_path, [free_port()], "--wait", "0.5", *extra)
         assert r.returncode == 2 and what in r.stderr and "Traceback" not in r.stderr, (extra, r.stderr)
         assert len(r.stderr.strip().splitlines()) == 1

@@ -28,11 +28,11 @@ import numpy as np
 import pytest
 
 from casestudy.attack import rss_mb
-from casestudy.demo import _env, start_actuator, stop
+from casestudy.demo import _env
 from protocol import ContractAcceptance, Keys, LoopStart, PlantState, content_hash, decode, encode
 from protocol.auth import new_session_key, state_tag
 
-from helpers import CASE, ROOT, ControllerSession, actuator, ask, controller, wait_alive, zenoh_session  # noqa: F401
+from helpers import CASE, ROOT, ControllerSession, actuator, ask, wait_alive, zenoh_session  # noqa: F401
 
 KEYS = Keys()
 SLOW = ROOT / "tests" / "data" / "slow_actuator.toml"
@@ -40,7 +40,7 @@ SLOW = ROOT / "tests" / "data" / "slow_actuator.toml"
 
 # --- a third peer during a real loop ------------------------------------------------------------
 
-def test_third_peer_cannot_swap_stall_or_trick_a_running_loop(actuator, tmp_path):
+def test_third_peer_cannot_swap_stall_or_trick_a_running_loop(procs, actuator, tmp_path):
     """The real-time bench (10 s of wall clock) runs a robust 0.1 degree loop of controller
     'controller'; meanwhile a third peer tries every attack of issue 8. The loop must finish with
     exit 0, zero violations, zero breaches and no 'controller lost', and every attack must be
@@ -50,7 +50,7 @@ def test_third_peer_cannot_swap_stall_or_trick_a_running_loop(actuator, tmp_path
     wait_alive(s, KEYS.liveliness)
     states: list[PlantState] = []
     sub = s.declare_subscriber(KEYS.plant_state, lambda smp: states.append(decode(smp.payload.to_bytes())))
-    ctl = controller(port, tmp_path, "--designs", "robust", "--contract-deg", "0.1")
+    ctl = procs.controller(port, tmp_path, "--designs", "robust", "--contract-deg", "0.1")
     try:
         deadline = time.monotonic() + 60
         while not any(st.k >= 3 for st in states) and time.monotonic() < deadline:
@@ -158,7 +158,7 @@ def test_only_the_owners_token_marks_controller_lost(actuator, tmp_path):
 
 
 @pytest.mark.serial
-def test_a_stopped_subscriber_does_not_stall_the_realtime_bench(actuator, tmp_path):
+def test_a_stopped_subscriber_does_not_stall_the_realtime_bench(procs, actuator, tmp_path):
     """A peer subscribes to the plant states, the events and the commands, then is SIGSTOPped for
     the whole loop: the real-time loop keeps its period (no missed command, no late period of a
     whole T_s) and the controller exits 0."""
@@ -171,12 +171,12 @@ def test_a_stopped_subscriber_does_not_stall_the_realtime_bench(actuator, tmp_pa
             "'cascade/actuator/steering/bench/command')]\n"
             "print('ready', flush=True)\n"
             "time.sleep(3600)\n") % (str(ROOT), port)
-    peer = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, env=_env())
+    peer = procs.popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, env=_env())
     try:
         assert peer.stdout.readline().strip() == "ready"
         time.sleep(0.5)
         os.kill(peer.pid, signal.SIGSTOP)
-        ctl = controller(port, tmp_path, "--designs", "robust", "--contract-deg", "0.5")
+        ctl = procs.controller(port, tmp_path, "--designs", "robust", "--contract-deg", "0.5")
         out, err = ctl.communicate(timeout=120)
     finally:
         os.kill(peer.pid, signal.SIGCONT)
@@ -192,7 +192,7 @@ def test_a_stopped_subscriber_does_not_stall_the_realtime_bench(actuator, tmp_pa
 # --- fair, bounded service ----------------------------------------------------------------------
 
 @pytest.mark.serial
-def test_flood_of_refusals_leaves_another_client_fast_and_memory_flat(actuator):
+def test_flood_of_refusals_leaves_another_client_fast_and_memory_flat(procs, actuator):
     """One client floods refusals (12 threads, a new too-short T_s each time) for 10 s; another
     client's error-set round trips keep their p99 under 50 ms, and the actuator's RSS grows by
     less than 20 MB. (Before: p99 0.3-7 s, RSS +9 MB/s.) Serial: the p99 is a timing bound."""
@@ -203,9 +203,9 @@ def test_flood_of_refusals_leaves_another_client_fast_and_memory_flat(actuator):
     wait_alive(s, KEYS.liveliness)
     measure(s, KEYS, 1.0)                       # warm: the honest request's gains are cached
     rss0 = rss_mb(proc.pid)
-    flood = subprocess.Popen([sys.executable, "-m", "casestudy.attack", "flood", "--connect", f"tcp/127.0.0.1:{port}",
-                              "--kind", "refusals", "--threads", "12", "--seconds", "10"],
-                             stdout=subprocess.PIPE, text=True, env=_env(), cwd=str(ROOT))
+    flood = procs.popen([sys.executable, "-m", "casestudy.attack", "flood", "--connect", f"tcp/127.0.0.1:{port}",
+                         "--kind", "refusals", "--threads", "12", "--seconds", "10"],
+                        stdout=subprocess.PIPE, text=True, env=_env(), cwd=str(ROOT))
     try:
         assert flood.stdout.readline().strip() == "flooding"
         time.sleep(1.0)
@@ -271,20 +271,20 @@ def test_busy_and_size_limits(actuator):
 
 # --- persisted contracts ------------------------------------------------------------------------
 
-def test_restart_with_another_model_does_not_resume_the_old_contract(actuator, tmp_path):
+def test_restart_with_another_model_does_not_resume_the_old_contract(procs, actuator, tmp_path):
     """The stored contract carries a fingerprint of the model and settings; the actuator restarted
     with a slower model sets it aside (loudly), declares the new model's W_x, and a controller
     that stored the old contract refuses to run on it (exit 4)."""
     a_dir, c_dir = tmp_path / "a", tmp_path / "c"
     proc, port = actuator("--state-dir", str(a_dir))
     args = ("--designs", "robust", "--contract-deg", "0.3", "--state-dir", str(c_dir))
-    r = controller(port, tmp_path / "r1", *args)
+    r = procs.controller(port, tmp_path / "r1", *args)
     assert r.wait(120) == 0, r.stderr.read()
     stored = json.loads((a_dir / "contract.json").read_text())
     assert len(stored["fingerprint"]) == 64 and len(json.loads((c_dir / "contract.json").read_text())["fingerprint"]) == 64
     (a_dir / ".contract.dead.tmp").write_text("{")            # a write interrupted by SIGKILL
-    assert stop(proc) == 0
-    proc2 = start_actuator(port, SLOW, CASE, extra=["--state-dir", str(a_dir), "--log-level", "WARNING"])
+    assert procs.stop(proc) == 0
+    proc2 = procs.start_actuator(port, SLOW, CASE, extra=["--state-dir", str(a_dir), "--log-level", "WARNING"])
     try:
         s = zenoh_session(port)
         wait_alive(s, KEYS.liveliness)
@@ -295,11 +295,11 @@ def test_restart_with_another_model_does_not_resume_the_old_contract(actuator, t
         cs = ControllerSession(s, KEYS, "probe")
         assert cs.reply.W_x != stored["content"]["W_x"]         # the new model's W_x, not the old one
         s.close()
-        r = controller(port, tmp_path / "r2", *args)
+        r = procs.controller(port, tmp_path / "r2", *args)
         out, err = r.communicate(timeout=120)
         assert r.returncode == 4 and "holds none" in err
     finally:
-        stop(proc2)
+        procs.stop(proc2)
     assert "moved to contract.json.stale" in proc2.stderr.read()
 
 
@@ -374,13 +374,15 @@ def test_no_refusal_quotes_a_number_derived_from_the_private_model(actuator):
     assert seen == len(free) + len(menu)
 
 
-def test_two_controllers_share_one_bench_in_turn(actuator, tmp_path):
+def test_two_controllers_share_one_bench_in_turn(procs, actuator, tmp_path):
     """Two `controller-node run` with different ids on one lockstep actuator at once: each holds
     its own contract; the one that finds the bench busy waits for the other's loop, then runs.
     Both finish with exit 0 and no violations, each loop checked against its own contract."""
     proc, port = actuator()
-    a = controller(port, tmp_path / "a", "--controller-id", "oem-a", "--designs", "robust", "--contract-deg", "0.1")
-    b = controller(port, tmp_path / "b", "--controller-id", "oem-b", "--designs", "robust", "--contract-deg", "0.5")
+    a = procs.controller(port, tmp_path / "a", "--controller-id", "oem-a", "--designs", "robust",
+                         "--contract-deg", "0.1")
+    b = procs.controller(port, tmp_path / "b", "--controller-id", "oem-b", "--designs", "robust",
+                         "--contract-deg", "0.5")
     outs = [p.communicate(timeout=180) for p in (a, b)]
     assert a.returncode == 0 and b.returncode == 0, [o[1][-800:] for o in outs]
     for name, du in (("a", 0.1), ("b", 0.5)):

@@ -11,10 +11,9 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from casestudy.demo import start_actuator, stop
 from controller_node.substitution import Basis, check_substitution, load_basis
 
-from helpers import CASE, ROOT, actuator, controller  # noqa: F401  (actuator: the fixture)
+from helpers import CASE, ROOT, actuator  # noqa: F401  (actuator: the fixture)
 
 FAST = ROOT / "cases" / "suppliers" / "steering_fast.toml"
 SLOW = ROOT / "cases" / "suppliers" / "steering_slow.toml"
@@ -63,12 +62,12 @@ def test_check_substitution_inside_and_each_way_out():
         check_substitution({"du_max": [DU]}, decl(), reply())
 
 
-def test_replaced_actuator_better_keeps_contract_and_C_worse_is_refused_or_renegotiated(actuator, tmp_path):
+def test_replaced_actuator_better_keeps_contract_and_C_worse_is_refused_or_renegotiated(procs, actuator, tmp_path):
     a_dir, c_dir = tmp_path / "a", tmp_path / "c"
     args = ("--designs", "robust", "--contract-deg", "0.3", "--state-dir", str(c_dir))
 
     def run(port, out, *more):
-        r = controller(port, tmp_path / out, *args, *more)
+        r = procs.controller(port, tmp_path / out, *args, *more)
         o, e = r.communicate(timeout=120)
         doc = json.loads((tmp_path / out / "summary.json").read_text()) if (tmp_path / out / "summary.json").exists() \
             else None
@@ -81,8 +80,8 @@ def test_replaced_actuator_better_keeps_contract_and_C_worse_is_refused_or_reneg
     b1 = load_basis(c_dir, c1["contract_id"], c1["fingerprint"])
     assert b1 is not None and b1.W_x.tolist() == c1["content"]["W_x"] and b1.u_hi.tolist() == [0.5]
     # a better replacement (faster, better damped), same id, same state dir: it sets the old contract aside
-    assert stop(proc) == 0
-    proc = start_actuator(port, FAST, CASE, extra=["--state-dir", str(a_dir)])
+    assert procs.stop(proc) == 0
+    proc = procs.start_actuator(port, FAST, CASE, extra=["--state-dir", str(a_dir)])
     try:
         status, err, doc = run(port, "r2", "--substitution", "check")
         assert status == 0, err
@@ -102,9 +101,9 @@ def test_replaced_actuator_better_keeps_contract_and_C_worse_is_refused_or_reneg
         assert status == 0, err
         assert any("resumed contract" in e for e in doc["events"]) and doc["runs"][0]["rci"] == r1["rci"]
     finally:
-        assert stop(proc) == 0
+        assert procs.stop(proc) == 0
     # a worse replacement (slower, less damped, smaller range)
-    proc = start_actuator(port, SLOW, CASE, extra=["--state-dir", str(a_dir)])
+    proc = procs.start_actuator(port, SLOW, CASE, extra=["--state-dir", str(a_dir)])
     try:
         status, err, doc = run(port, "r4", "--substitution", "check")
         assert status == 7, err
@@ -121,4 +120,4 @@ def test_replaced_actuator_better_keeps_contract_and_C_worse_is_refused_or_reneg
         b5 = load_basis(c_dir, c5["contract_id"], c5["fingerprint"])
         assert b5 is not None and b5.W_x.tolist() == r5["W_x_declared"] and b5.u_hi.tolist() == [0.45]
     finally:
-        assert stop(proc) == 0
+        assert procs.stop(proc) == 0

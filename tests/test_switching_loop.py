@@ -182,7 +182,7 @@ def test_switching_refuses_bad_transition_bounds(vehicle, port_cls, text):
 
 
 # ------------------------------------------------------------------ over Zenoh, real processes
-from helpers import actuator, ask, controller, wait_alive, zenoh_session  # noqa: E402,F401  (fixture)
+from helpers import actuator, ask, wait_alive, zenoh_session  # noqa: E402,F401  (fixture)
 
 
 def test_switch_bounds_over_zenoh_match_the_model_and_refuse_bad_requests(actuator, vehicle, tmp_path):
@@ -235,7 +235,7 @@ def test_switch_bounds_over_zenoh_match_the_model_and_refuse_bad_requests(actuat
         s2.close()
 
 
-def test_switching_design_over_zenoh_two_processes(actuator, tmp_path):
+def test_switching_design_over_zenoh_two_processes(procs, actuator, tmp_path):
     """``controller-node run --designs switching`` against a real actuator process: the record that
     make demo shows, with the bench's verdict (true cascade, every command checked against the
     accepted fast contract) and fig6_switching.png."""
@@ -243,7 +243,7 @@ def test_switching_design_over_zenoh_two_processes(actuator, tmp_path):
 
     _, port = actuator()
     out = tmp_path / "out"
-    proc = controller(port, out, "--designs", "switching")
+    proc = procs.controller(port, out, "--designs", "switching")
     stdout, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 0, stderr[-3000:]
     doc = json.loads((out / "summary.json").read_text())

@@ -6,9 +6,11 @@ bench. The test also checks that the traffic really crossed the veth pair (its b
 that the two namespaces do not share a loopback (the controller cannot reach the actuator's
 127.0.0.1 listener).
 
-Needs root and ``ip netns``; skipped otherwise (e.g. in an unprivileged container). The
-namespaces and the addresses on the veth ends (10.213.7.1/30 and 10.213.7.2/30) exist only for
-the duration of the test and are removed by the fixture's finalizer, also on failure.
+Needs root and ``ip netns``. It changes the machine while it runs (two network namespaces, bound
+under /run/netns, and a veth pair), so it runs only when asked for, alone: ``make
+test-privileged`` (CASCADE_TEST_NETNS=1); skipped otherwise. The namespaces and the addresses on
+the veth ends (10.213.7.1/30 and 10.213.7.2/30) exist only for the duration of the test and are
+removed by the fixture's finalizer, also on failure.
 """
 
 from __future__ import annotations
@@ -33,11 +35,12 @@ ACT_IP, CTL_IP, PREFIX_LEN = "10.213.7.1", "10.213.7.2", 30
 PORT = 7447  # free by construction: the namespace is new
 LOOPBACK_PORT = 7448  # the actuator also listens on its own loopback, to show the controller cannot reach it
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow,
+              pytest.mark.privileged("CASCADE_TEST_NETNS", "adds network namespaces and a veth pair (root)")]
 
 
-def _ip(*args, check=True, timeout=10) -> subprocess.CompletedProcess:
-    res = subprocess.run(["ip", *args], capture_output=True, text=True, timeout=timeout)
+def _ip(procs, *args, check=True, timeout=10) -> subprocess.CompletedProcess:
+    res = procs.run(["ip", *args], capture_output=True, text=True, timeout=timeout)
     if check and res.returncode != 0:
         raise RuntimeError(f"ip {' '.join(args)}: exit {res.returncode}: {res.stderr.strip()}")
     return res
@@ -46,7 +49,8 @@ def _ip(*args, check=True, timeout=10) -> subprocess.CompletedProcess:
 class Hosts:
     """Two namespaces ``act`` and ``ctl``, a veth pair between them, ``lo`` up in both."""
 
-    def __init__(self, tag: str):
+    def __init__(self, tag: str, procs):
+        self.procs = procs
         self.act, self.ctl = f"cc-act-{tag}", f"cc-ctl-{tag}"
         # interface names are limited to 15 characters
         self.act_if, self.ctl_if = f"cca{tag}"[:15], f"ccc{tag}"[:15]
@@ -54,19 +58,19 @@ class Hosts:
 
     def up(self) -> None:
         for ns in (self.act, self.ctl):
-            _ip("netns", "add", ns)
+            _ip(self.procs, "netns", "add", ns)
             self.made.append(ns)
-        _ip("link", "add", self.act_if, "netns", self.act, "type", "veth", "peer", "name", self.ctl_if,
+        _ip(self.procs, "link", "add", self.act_if, "netns", self.act, "type", "veth", "peer", "name", self.ctl_if,
             "netns", self.ctl)
         for ns, ifname, addr in ((self.act, self.act_if, ACT_IP), (self.ctl, self.ctl_if, CTL_IP)):
-            _ip("-n", ns, "link", "set", "lo", "up")
-            _ip("-n", ns, "addr", "add", f"{addr}/{PREFIX_LEN}", "dev", ifname)
-            _ip("-n", ns, "link", "set", ifname, "up")
+            _ip(self.procs, "-n", ns, "link", "set", "lo", "up")
+            _ip(self.procs, "-n", ns, "addr", "add", f"{addr}/{PREFIX_LEN}", "dev", ifname)
+            _ip(self.procs, "-n", ns, "link", "set", ifname, "up")
 
     def down(self) -> None:
         # deleting a namespace removes its veth end, and with it the peer
         for ns in reversed(self.made):
-            _ip("netns", "del", ns, check=False)
+            _ip(self.procs, "netns", "del", ns, check=False)
         self.made.clear()
 
     def exec_argv(self, ns: str, *argv) -> list[str]:
@@ -74,7 +78,7 @@ class Hosts:
 
     def counters(self, ns: str, ifname: str) -> tuple[int, int]:
         """(tx_bytes, rx_bytes) of ``ifname`` as seen inside ``ns``."""
-        res = subprocess.run(self.exec_argv(ns, "cat", f"/sys/class/net/{ifname}/statistics/tx_bytes",
+        res = self.procs.run(self.exec_argv(ns, "cat", f"/sys/class/net/{ifname}/statistics/tx_bytes",
                                             f"/sys/class/net/{ifname}/statistics/rx_bytes"),
                              capture_output=True, text=True, timeout=10, check=True)
         tx, rx = res.stdout.split()
@@ -82,12 +86,12 @@ class Hosts:
 
 
 @pytest.fixture
-def hosts(request):
+def hosts(request, procs):
     if os.geteuid() != 0:
         pytest.skip("needs root (network namespaces)")
     if shutil.which("ip") is None:
         pytest.skip("needs the 'ip' command (iproute2)")
-    h = Hosts(f"{os.getpid()}")
+    h = Hosts(f"{os.getpid()}", procs)
     request.addfinalizer(h.down)
     try:
         h.up()
@@ -112,21 +116,21 @@ def _stop(proc: subprocess.Popen) -> None:
             pass
 
 
-def _can_connect(h: Hosts, ns: str, host: str, port: int) -> bool:
+def _can_connect(procs, h: Hosts, ns: str, host: str, port: int) -> bool:
     code = ("import socket,sys\n"
             f"try: socket.create_connection(({host!r}, {port}), timeout=2).close()\n"
             "except OSError: sys.exit(1)\n")
-    res = subprocess.run(h.exec_argv(ns, sys.executable, "-c", code), capture_output=True, timeout=15)
+    res = procs.run(h.exec_argv(ns, sys.executable, "-c", code), capture_output=True, timeout=15)
     return res.returncode == 0
 
 
-def test_negotiation_and_closed_loop_between_two_namespaces(hosts, tmp_path):
+def test_negotiation_and_closed_loop_between_two_namespaces(procs, hosts, tmp_path):
     h = hosts
     out = tmp_path / "results"
     act_tx0, act_rx0 = h.counters(h.act, h.act_if)
     ctl_tx0, ctl_rx0 = h.counters(h.ctl, h.ctl_if)
 
-    actuator = subprocess.Popen(
+    actuator = procs.popen(
         h.exec_argv(h.act, sys.executable, "-m", "actuator_node", "serve", "--actuator", ACT,
                     "--bench-case", CASE, "--listen", f"tcp/{ACT_IP}:{PORT}",
                     "--listen", f"tcp/127.0.0.1:{LOOPBACK_PORT}", "--log-level", "WARNING"),
@@ -150,12 +154,12 @@ def test_negotiation_and_closed_loop_between_two_namespaces(hosts, tmp_path):
                         f"stderr: {actuator.stderr.read()}")
 
         # separate hosts: the actuator's loopback listener is reachable in its own namespace only
-        assert _can_connect(h, h.act, "127.0.0.1", LOOPBACK_PORT)
-        assert not _can_connect(h, h.ctl, "127.0.0.1", LOOPBACK_PORT)
-        assert _can_connect(h, h.ctl, ACT_IP, PORT)
+        assert _can_connect(procs, h, h.act, "127.0.0.1", LOOPBACK_PORT)
+        assert not _can_connect(procs, h, h.ctl, "127.0.0.1", LOOPBACK_PORT)
+        assert _can_connect(procs, h, h.ctl, ACT_IP, PORT)
 
         t0 = time.monotonic()
-        controller = subprocess.Popen(
+        controller = procs.popen(
             h.exec_argv(h.ctl, sys.executable, "-m", "controller_node", "run", "--plant", CASE,
                         "--connect", f"tcp/{ACT_IP}:{PORT}", "--listen", f"tcp/{CTL_IP}:0", "--out", out,
                         "--designs", "robust", "--wait", "20", "--timeout", "5"),

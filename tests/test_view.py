@@ -14,18 +14,18 @@ import urllib.request
 import numpy as np
 import pytest
 
-from helpers import CASE, actuator, controller  # noqa: F401  (actuator: fixture)
+from helpers import CASE, actuator  # noqa: F401  (actuator: fixture)
 
 CHROMIUM = "/usr/bin/chromium"
 needs_chromium = pytest.mark.skipif(not os.path.exists(CHROMIUM), reason="no /usr/bin/chromium: install the Debian "
                                     "package chromium (make test does it when apt-get exists)")
 
 
-def _dump_dom(url: str, profile, budget_ms: int) -> subprocess.CompletedProcess:
+def _dump_dom(procs, url: str, profile, budget_ms: int) -> subprocess.CompletedProcess:
     """The page at ``url`` rendered by headless Chromium; its DOM is the process's stdout."""
-    return subprocess.run([CHROMIUM, "--headless=new", "--no-sandbox", "--disable-gpu", f"--user-data-dir={profile}",
+    return procs.run([CHROMIUM, "--headless=new", "--no-sandbox", "--disable-gpu", f"--user-data-dir={profile}",
                            f"--virtual-time-budget={budget_ms}", "--dump-dom", url],
-                          capture_output=True, text=True, timeout=60)
+                     capture_output=True, text=True, timeout=60)
 
 
 def _store(max_points=5):
@@ -97,11 +97,11 @@ def test_view_binds_to_loopback_only():
         v.close()
 
 
-def _start_view_run(actuator, tmp_path, hold: float):  # noqa: F811
+def _start_view_run(procs, actuator, tmp_path, hold: float):  # noqa: F811
     """An actuator process and ``controller-node run --view 127.0.0.1:0``; returns (proc, url)."""
     _, port = actuator()
-    proc = controller(port, tmp_path / "out", "--designs", "robust", "--contract-deg", "0.3",
-                      "--view", "127.0.0.1:0", "--view-hold", f"{hold:g}")
+    proc = procs.controller(port, tmp_path / "out", "--designs", "robust", "--contract-deg", "0.3",
+                            "--view", "127.0.0.1:0", "--view-hold", f"{hold:g}")
     line = proc.stdout.readline()
     m = re.match(r"live view: (http://127\.0\.0\.1:\d+/)$", line.strip())
     assert m, f"first line {line!r}; stderr {proc.stderr.read() if proc.poll() is not None else ''}"
@@ -124,8 +124,8 @@ def _wait_ended(url: str, timeout: float = 30.0) -> dict:
 
 
 @pytest.fixture
-def view_run(actuator, tmp_path):  # noqa: F811
-    proc, url = _start_view_run(actuator, tmp_path, hold=15)
+def view_run(procs, actuator, tmp_path):  # noqa: F811
+    proc, url = _start_view_run(procs, actuator, tmp_path, hold=15)
     yield proc, url, _wait_ended(url)
     proc.kill()
     proc.wait(5)
@@ -159,10 +159,10 @@ def test_a_real_run_served_as_json(view_run):
 
 
 @needs_chromium
-def test_the_page_in_headless_chromium(view_run, tmp_path):
+def test_the_page_in_headless_chromium(procs, view_run, tmp_path):
     proc, url, doc = view_run
     profile = tmp_path / "chromium-profile"
-    out = _dump_dom(url, profile, 4000)
+    out = _dump_dom(procs, url, profile, 4000)
     dom = out.stdout
     assert "<body" in dom, out.stderr[-2000:]
     body = dom[dom.index("<body"):dom.index("<script")]
@@ -201,7 +201,7 @@ def test_run_refuses_a_view_on_another_host(tmp_path, capsys):
 
 
 @needs_chromium
-def test_peer_and_case_texts_stay_text_in_the_browser(tmp_path):
+def test_peer_and_case_texts_stay_text_in_the_browser(procs, tmp_path):
     """A hostile event text (from a peer) and signal name (from a case file) are shown as text."""
     from controller_node.view import start_view
 
@@ -217,7 +217,7 @@ def test_peer_and_case_texts_stay_text_in_the_browser(tmp_path):
     st.round_asked(np.array([0.005]))           # a round in flight: asked, not answered yet
     v = start_view(st, "127.0.0.1:0")
     try:
-        out = _dump_dom(v.url, tmp_path / "profile", 3000)
+        out = _dump_dom(procs, v.url, tmp_path / "profile", 3000)
     finally:
         v.close()
     dom = out.stdout

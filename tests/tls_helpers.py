@@ -16,7 +16,6 @@ import json
 import os
 import re
 import shutil
-import subprocess
 import sys
 from pathlib import Path
 
@@ -33,21 +32,22 @@ OPENSSL_MISSING = None if shutil.which("openssl") else (
 CONSOLE_SCRIPTS = {"actuator-node": "actuator_node", "controller-node": "controller_node"}
 
 
-def make_certs(folder: Path, *names: str, san: str = "") -> Path:
-    """A CA in ``folder`` (made once) and, for each name, ``name.key`` + ``name.pem`` (CN=name)."""
+def make_certs(procs, folder: Path, *names: str, san: str = "") -> Path:
+    """A CA in ``folder`` (made once) and, for each name, ``name.key`` + ``name.pem`` (CN=name);
+    ``procs`` (tests/processes.py) owns the processes."""
     env = dict(os.environ, CERT_DAYS="2")
     if san:
         env["CERT_SAN"] = san
-    done = subprocess.run(["sh", str(MAKE_CERTS), str(folder), *names], env=env, capture_output=True,
-                          text=True, timeout=60)
+    done = procs.run(["sh", str(MAKE_CERTS), str(folder), *names], env=env, capture_output=True,
+                     text=True, timeout=60)
     if done.returncode != 0:
         raise RuntimeError(f"make-certs.sh failed ({done.returncode}): {done.stderr.strip()[-500:]}")
     return folder
 
 
-def cert_subject_and_san(pem: Path) -> tuple[str, str]:
-    out = subprocess.run(["openssl", "x509", "-in", str(pem), "-noout", "-subject", "-ext", "subjectAltName"],
-                         capture_output=True, text=True, check=True).stdout
+def cert_subject_and_san(procs, pem: Path) -> tuple[str, str]:
+    out = procs.run(["openssl", "x509", "-in", str(pem), "-noout", "-subject", "-ext", "subjectAltName"],
+                    capture_output=True, text=True, check=True, timeout=60).stdout
     subject = re.search(r"subject=\s*(.*)", out).group(1).strip()
     san = out.split("Subject Alternative Name:", 1)[1].strip() if "Subject Alternative Name:" in out else ""
     return subject, san
