@@ -54,6 +54,7 @@ def _no_process_left_in_the_session(request):
     processes.TOKEN = token
     os.environ[processes.MARKER] = token     # also what a test starts without an owner inherits
     yield
+    processes.ForkServer.shutdown()
     if saved is None:
         os.environ.pop(processes.MARKER, None)
     else:

@@ -9,26 +9,44 @@ every one carries an environment marker, so that anything left behind can be fou
   ``module_procs`` (one test module).
 * :func:`survivors` finds the processes that carry a token (``/proc/*/environ``); conftest checks
   after each test module and at the end of the session that none is left, kills any and fails.
+* ``python -m <project module> ...`` is forked from a fork server (tests/forkserver.py) that has
+  the third-party libraries imported already: the same process a fresh interpreter would be, a
+  second sooner. ``CASCADE_TEST_FORK=0`` execs a fresh interpreter for everything; ``fresh=True``
+  does for one process (the tests of the entry points themselves).
 """
 
 from __future__ import annotations
 
 import os
+import pickle
 import signal
+import socket
+import struct
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 MARKER = "CASCADE_TEST_OWNER"
+FORK_MODULES = ("protocol", "controller_node", "actuator_node", "casestudy")
+#: variables a Python reads at start-up: a child forked from the server must see the same values
+STARTUP_VARS = ("PYTHONPATH", "PYTHONHOME", "PYTHONHASHSEED", "PYTHONWARNINGS", "PYTHONOPTIMIZE", "PYTHONSAFEPATH",
+                "PYTHONDEVMODE", "PYTHONMALLOC", "PYTHONFAULTHANDLER", "PYTHONTRACEMALLOC", "PYTHONIOENCODING",
+                "PYTHONUTF8", "PYTHONNOUSERSITE", "PYTHONUSERBASE", "PYTHONPLATLIBDIR", "PYTHONINTMAXSTRDIGITS",
+                "PYTHONNODEBUGRANGES", "PYTHONVERBOSE", "PYTHONINSPECT", "PYTHONSTARTUP", "PYTHONEXECUTABLE",
+                "PYTHONBREAKPOINT", "PYTHONDONTWRITEBYTECODE", "PYTHONPYCACHEPREFIX", "PYTHONCOERCECLOCALE",
+                "LC_ALL", "LC_CTYPE", "LANG")
+#: ... and the preloaded libraries at import (matplotlib's backend, the BLAS thread pools, numpy)
+STARTUP_PREFIXES = ("MPL", "OPENBLAS", "OMP_", "MKL_", "GOTO", "NPY_", "NUMPY_", "SCIPY_")
 
 #: this process's token (set by conftest: the session's, and the xdist worker's)
 TOKEN: str | None = None
 #: every Processes not closed yet (their processes may legitimately run)
 _LIVE: set["Processes"] = set()
-#: pid -> command line of what the owners started
+#: pid -> command line of what the owners started (a forked child's /proc cmdline is the server's)
 _STARTED: dict[int, str] = {}
 
 
@@ -46,10 +64,173 @@ def _marked(env) -> dict:
     return env
 
 
+def _path_list(value: str | None) -> list[str]:
+    out: list[str] = []
+    for p in (value or "").split(os.pathsep):
+        if p and os.path.abspath(p) not in out:
+            out.append(os.path.abspath(p))
+    return out
+
+
+# --- the fork server ---------------------------------------------------------------------------
+
+class ForkServer:
+    """One per test process, started on first use; see tests/forkserver.py."""
+
+    _instance: "ForkServer | None" = None
+    _lock = threading.Lock()
+
+    def __init__(self):
+        self.dir = tempfile.mkdtemp(prefix="cascade-forkserver-")
+        self.path = os.path.join(self.dir, "sock")
+        self.env = _marked(node_env())
+        self.proc = subprocess.Popen([sys.executable, str(Path(__file__).with_name("forkserver.py")), self.path],
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=self.env, cwd=self.dir,
+                                     start_new_session=True)
+        line = self.proc.stdout.readline()
+        if line.strip() != b"ready":
+            self.proc.kill()
+            raise RuntimeError(f"the fork server did not start (exit {self.proc.wait()})")
+
+    @classmethod
+    def get(cls) -> "ForkServer | None":
+        if os.environ.get("CASCADE_TEST_FORK", "1") == "0":
+            return None
+        with cls._lock:
+            if cls._instance is None or cls._instance.proc.poll() is not None:
+                cls._instance = ForkServer()
+            return cls._instance
+
+    @classmethod
+    def shutdown(cls) -> None:
+        with cls._lock:
+            fs, cls._instance = cls._instance, None
+        if fs is not None:
+            fs.proc.stdin.close()
+            try:
+                fs.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                fs.proc.kill()
+                fs.proc.wait()
+            fs.proc.stdout.close()
+            try:
+                os.unlink(fs.path)
+                os.rmdir(fs.dir)
+            except OSError:
+                pass
+
+    @classmethod
+    def pid(cls) -> int | None:
+        return cls._instance.proc.pid if cls._instance is not None else None
+
+    def can_fork(self, cmd, env: dict, cwd) -> str | None:
+        """The module to run if ``cmd`` is ``python -m <project module> ...`` and ``env`` starts a
+        Python as the server's did; else None."""
+        if len(cmd) < 3 or str(cmd[0]) != sys.executable or cmd[1] != "-m":
+            return None
+        module = str(cmd[2])
+        if module.split(".")[0] not in FORK_MODULES:
+            return None
+        prefixed = {v for e in (self.env, env) for v in e if v.startswith(STARTUP_PREFIXES)}
+        for var in (*STARTUP_VARS, *sorted(prefixed)):
+            mine, theirs = self.env.get(var), env.get(var)
+            if var == "PYTHONPATH":            # python -m puts the working directory first anyway
+                here = os.path.abspath(cwd)
+                if [p for p in _path_list(mine) if p != here] != [p for p in _path_list(theirs) if p != here]:
+                    return None
+            elif (mine or None) != (theirs or None):
+                return None
+        return module
+
+    def spawn(self, module: str, args: list[str], env: dict, cwd: str, fds: list[int], new_session: bool):
+        conn = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        try:
+            conn.connect(self.path)
+            body = pickle.dumps({"module": module, "args": args, "env": env, "cwd": cwd, "new_session": new_session})
+            socket.send_fds(conn, [struct.pack("!Q", len(body))], fds)
+            conn.sendall(body)
+            pid = struct.unpack("!i", _recv_exactly(conn, 4, None))[0]
+        except BaseException:
+            conn.close()
+            raise
+        return pid, conn
+
+
+def _recv_exactly(conn: socket.socket, n: int, timeout: float | None) -> bytes:
+    conn.settimeout(timeout)
+    data = b""
+    while len(data) < n:
+        part = conn.recv(n - len(data))
+        if not part:
+            raise EOFError
+        data += part
+    return data
+
+
+class ForkedPopen(subprocess.Popen):
+    """A :class:`subprocess.Popen` whose child is forked by the fork server instead of exec'd:
+    everything else (pipes, communicate, wait, signals, exit status) works as for Popen."""
+
+    def __init__(self, server: ForkServer, module: str, cmd, **kw):
+        self._server, self._module, self._margs = server, module, [str(a) for a in cmd[3:]]
+        self._conn = None
+        super().__init__(cmd, **kw)
+
+    def _execute_child(self, args, executable, preexec_fn, close_fds, pass_fds, cwd, env, startupinfo, creationflags,
+                       shell, p2cread, p2cwrite, c2pread, c2pwrite, errread, errwrite, restore_signals, gid, gids,
+                       uid, umask, start_new_session, process_group):
+        fds = [p2cread if p2cread != -1 else 0, c2pwrite if c2pwrite != -1 else 1, errwrite if errwrite != -1 else 2]
+        sys.audit("subprocess.Popen", executable or args[0], args, cwd, env)
+        self.pid, self._conn = self._server.spawn(self._module, self._margs, dict(os.environ if env is None else env),
+                                                  os.path.abspath(cwd or os.getcwd()), fds, start_new_session)
+        self._child_created = True
+        self._close_pipe_fds(p2cread, p2cwrite, c2pread, c2pwrite, errread, errwrite)
+
+    def _status(self, timeout):
+        """The wait status from the server (None while it runs)."""
+        try:
+            return struct.unpack("!i", _recv_exactly(self._conn, 4, timeout))[0]
+        except (BlockingIOError, socket.timeout):
+            return None
+        except (EOFError, OSError):          # the server is gone; it killed its children
+            return 9                          # as killed by SIGKILL
+
+    def _internal_poll(self, _deadstate=None, **_):
+        if self.returncode is None and self._waitpid_lock.acquire(False):
+            try:
+                if self.returncode is None:
+                    sts = self._status(0.0)
+                    if sts is not None:
+                        self._handle_exitstatus(sts)
+                        self._conn.close()
+            finally:
+                self._waitpid_lock.release()
+        return self.returncode
+
+    def _wait(self, timeout):
+        if self.returncode is not None:
+            return self.returncode
+        end = None if timeout is None else time.monotonic() + timeout
+        while self.returncode is None:
+            with self._waitpid_lock:
+                if self.returncode is not None:
+                    break
+                left = None if end is None else max(0.0, end - time.monotonic())
+                sts = self._status(left if left is None else max(left, 1e-6))
+                if sts is not None:
+                    self._handle_exitstatus(sts)
+                    self._conn.close()
+                    break
+            if end is not None and time.monotonic() >= end:
+                raise subprocess.TimeoutExpired(self.args, timeout)
+        return self.returncode
+
+
 # --- owning processes ---------------------------------------------------------------------------
 
 def _signal_group(p: subprocess.Popen, sig: int) -> None:
-    """``sig`` to ``p``'s process group if it leads one of its own (never ours), else to ``p``."""
+    """``sig`` to ``p``'s process group if it leads one of its own (never ours), else (or if the
+    group is not there yet: a forked child an instant before its setsid) to ``p`` alone."""
     if getattr(p, "_cascade_group", False) and p.pid != os.getpgid(0):
         try:
             os.killpg(p.pid, sig)
@@ -74,13 +255,19 @@ class Processes:
         _LIVE.add(self)
 
     # starting
-    def popen(self, cmd, *, env=None, start_new_session: bool = True, **kw) -> subprocess.Popen:
-        """:class:`subprocess.Popen` (same arguments), owned."""
+    def popen(self, cmd, *, env=None, fresh: bool = False, start_new_session: bool = True, **kw) -> subprocess.Popen:
+        """:class:`subprocess.Popen` (same arguments), owned. ``python -m <project module>`` is
+        forked from the fork server unless ``fresh`` (or CASCADE_TEST_FORK=0)."""
         if self not in _LIVE:
             raise RuntimeError(f"{self.name or 'Processes'} is closed")
         env = _marked(env)
         cmd = [str(c) for c in cmd] if not isinstance(cmd, (str, bytes)) else cmd
-        p = subprocess.Popen(cmd, env=env, start_new_session=start_new_session, **kw)
+        server = None if fresh or isinstance(cmd, (str, bytes)) or set(kw) - _FORKABLE_KW else ForkServer.get()
+        module = server.can_fork(cmd, env, kw.get("cwd") or os.getcwd()) if server is not None else None
+        if module is not None:
+            p = ForkedPopen(server, module, cmd, env=env, start_new_session=start_new_session, **kw)
+        else:
+            p = subprocess.Popen(cmd, env=env, start_new_session=start_new_session, **kw)
         p._cascade_group = start_new_session
         self.procs.append(p)
         _STARTED[p.pid] = " ".join(cmd) if isinstance(cmd, list) else str(cmd)
@@ -217,9 +404,16 @@ class Processes:
         self.close()
 
 
+_FORKABLE_KW = {"stdin", "stdout", "stderr", "text", "universal_newlines", "encoding", "errors", "cwd", "bufsize"}
+
+
 def live_pids() -> set[int]:
-    """The processes of owners not closed yet: they may run."""
-    return {p.pid for o in _LIVE for p in o.procs if p.returncode is None}
+    """The processes of owners not closed yet, and the fork server: they may run."""
+    pids = {p.pid for o in _LIVE for p in o.procs if p.returncode is None}
+    fs = ForkServer.pid()
+    if fs is not None:
+        pids.add(fs)
+    return pids
 
 
 # --- finding what is left ------------------------------------------------------------------------

@@ -204,7 +204,7 @@ def test_command_is_a_real_cli_invocation(procs, services, name, executable, sub
     # and the command line's --help for that subcommand works
     module = scripts()[executable].removesuffix(".__main__")
     r = procs.run([sys.executable, "-m", module, subcommand, "--help"], cwd=ROOT, env=env(),
-                  capture_output=True, text=True, timeout=60)
+                  capture_output=True, text=True, timeout=60, fresh=True)        # a fresh interpreter
     assert r.returncode == 0, r.stderr
     assert f"usage: {executable} {subcommand}" in r.stdout
     # each flag spelled out in full (argparse would also take an abbreviation)
@@ -314,7 +314,7 @@ def test_dockerfile_installs_the_package_on_python_311_or_later():
 
 def test_image_default_command_works(procs):
     r = procs.run([sys.executable, "-m", "actuator_node", "--help"], cwd=ROOT, env=env(),
-                  capture_output=True, text=True, timeout=60)
+                  capture_output=True, text=True, timeout=60, fresh=True)          # a fresh interpreter
     assert r.returncode == 0 and "usage: actuator-node" in r.stdout, r.stderr
 
 
