@@ -24,7 +24,20 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE") or ("ci" if os.enviro
 # process still carrying this worker's token that no open owner holds is killed and the run fails;
 # at the very end the controller (under xdist) does the same for the whole session's token.
 
+_blas_limits = None
+
+
 def pytest_configure(config):
+    # one BLAS thread in the test process, as in the nodes (protocol.cli.pin_blas_threads): for
+    # these small matrices a second OpenBLAS thread only adds hand-over waits, and two workers'
+    # spinning BLAS threads on two cores slow each other down (an expm: ~8 ms instead of ~0.1 ms).
+    # In-process only: the processes the tests start set up their own (and a test checks they do).
+    global _blas_limits
+    import numpy  # noqa: F401  (loads numpy's OpenBLAS)
+    import scipy.linalg  # noqa: F401  (loads scipy's)
+    from threadpoolctl import threadpool_limits
+
+    _blas_limits = threadpool_limits(1)
     if hasattr(config, "workerinput"):
         config._cascade_token = f"{config.workerinput['cascade_token']}/{config.workerinput['workerid']}"
     else:
