@@ -35,16 +35,17 @@ def _oracle(act, A_p, B_p, ts, du, cells, per_cell=40, T=400):
     A_e = np.zeros((n_p + n_a, n_p + n_a))
     A_e[:n_p, :n_p], A_e[:n_p, n_p:], A_e[n_p:, n_p:] = A_p, B_p @ act.C, act.A
     Abar = expm(act.A * ts)
-    P = [np.linalg.matrix_power(Abar, t) @ act.G for t in range(T)]
+    P = np.stack([np.linalg.matrix_power(Abar, t) @ act.G for t in range(T)])     # (T, n_a, m)
     K_a = np.diag(act.gain_diagonal)
     bx, bu = np.zeros((cells, n_p)), np.zeros((cells, m))
     for c in range(cells):
         for tau in np.linspace(c * ts / cells, (c + 1) * ts / cells, per_cell):
             X = expm(A_e * tau)[:, n_p:]
-            bx[c] = np.maximum(bx[c], sum(np.abs(X[:n_p] @ Pt) for Pt in P) @ du)
+            # sum over t of |X P_t| (and of |C X P_t| from t = 1), every t's matrix product at once
+            bx[c] = np.maximum(bx[c], np.abs(X[:n_p] @ P).sum(axis=0) @ du)
             S = K_a - act.C @ X[n_p:] @ act.G
             lam = np.clip(np.diag(S) / act.gain_diagonal, 0.0, 1.0)
-            su = np.abs(S - K_a @ np.diag(lam)) + sum(np.abs(act.C @ X[n_p:] @ Pt) for Pt in P[1:])
+            su = np.abs(S - K_a @ np.diag(lam)) + np.abs(act.C @ X[n_p:] @ P[1:]).sum(axis=0)
             bu[c] = np.maximum(bu[c], su @ du / np.abs(act.gain_diagonal))
     return bx, bu
 
