@@ -14,8 +14,10 @@ from helpers import ACTUATOR, CASE
 
 @pytest.fixture(scope="module")
 def summary(tmp_path_factory):
+    # 40 points per period on the truth's fine grid: the grid tests/test_intersample.py checks the
+    # robust-intersample designs on (it leaves the vehicle's five to this one reproduction)
     out = tmp_path_factory.mktemp("results")
-    doc = reproduce(out, CASE, ACTUATOR, substeps=10)
+    doc = reproduce(out, CASE, ACTUATOR, substeps=40)
     return out, doc
 
 
@@ -38,6 +40,20 @@ def test_outputs_written(summary):
     assert [round(r["du_max_deg"], 2) for r in inter] == [0.1, 0.2, 0.3, 0.4, 0.5]
     assert all(r["intersample_guarantee"] and r["intersample_max_ratio"] <= 1.0 for r in inter)
     assert not any(r["intersample_guarantee"] for r in on_disk["runs"] if r["design"] in ("robust", "nominal"))
+
+
+def test_every_intersample_design_holds_the_constraints_on_the_fine_grid(summary):
+    """tests/test_intersample.py's check of a robust-intersample design, on each of the vehicle's
+    five contracts (reproduced here once, not there again)."""
+    _, doc = summary
+    inter = [r for r in doc["runs"] if r["design"] == "robust-intersample"]
+    assert len(inter) == 5
+    for rec in inter:
+        assert rec["intersample_guarantee"] is True
+        assert rec["certified"] and rec["violations"] == 0 and rec["infeasible_steps"] == 0
+        assert rec["intersample_max_ratio"] <= 1.0, rec["intersample_max_ratio_by_quantity"]
+        grid = rec["intersample_grid"]
+        assert 40 % grid == 0 and np.asarray(rec["W_x_inter"]).shape == (grid, 2)
 
 
 def test_no_robust_design_violates_a_constraint(summary):

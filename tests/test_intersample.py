@@ -107,9 +107,9 @@ def test_bad_cells_are_refused_with_a_config_error():
 
 # ------------------------------------------------------------------ the design, against the truth
 # one contract per case where a case is slow (maglev, quadruple tank: ~8 s a contract); every
-# contract of the vehicle and the servo
-PLAN = [("vehicle_steering", i) for i in range(5)] + [("servo", i) for i in range(3)] + \
-       [("maglev", 2), ("quadruple_tank", 2)]
+# contract of the servo; every contract of the vehicle too, in tests/test_case_study.py (its
+# reproduction runs the five robust-intersample designs on this 40-point grid: not twice)
+PLAN = [("servo", i) for i in range(3)] + [("maglev", 2), ("quadruple_tank", 2)]
 
 
 @pytest.mark.parametrize("name,i", PLAN)
