@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import re
+import shutil
 import subprocess
 import time
 import urllib.request
@@ -16,9 +16,9 @@ import pytest
 
 from helpers import CASE, actuator  # noqa: F401  (actuator: fixture)
 
-CHROMIUM = "/usr/bin/chromium"
-needs_chromium = pytest.mark.skipif(not os.path.exists(CHROMIUM), reason="no /usr/bin/chromium: install the Debian "
-                                    "package chromium (make test does it when apt-get exists)")
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+needs_chromium = pytest.mark.skipif(CHROMIUM is None, reason="no chromium on PATH: install the Debian package "
+                                    "chromium (make test does it when apt-get exists)")
 
 
 def _dump_dom(procs, url: str, profile, budget_ms: int) -> subprocess.CompletedProcess:
