@@ -16,9 +16,9 @@ CHROMIUM := $(VENV)/.chromium
 
 all: test
 
+# (the pip that comes with Python 3.11+ installs this editable project as it is: no upgrade first)
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
@@ -28,13 +28,14 @@ $(CHROMIUM): | $(STAMP)
 	touch $(CHROMIUM)
 
 # two workers (pytest-xdist, one test file per worker at a time), then alone the tests marked
-# serial (they assert a timing bound that the other worker's load would blur); TEST_JOBS=1: serial.
-# Tests marked privileged (they change the machine: kernel trace settings, network namespaces)
-# are skipped here: make test-privileged, as root.
+# serial (they assert a timing bound that the other worker's load would blur; only the files that
+# have any are collected); TEST_JOBS=1: serial. Tests marked privileged (they change the machine:
+# kernel trace settings, network namespaces) are skipped here: make test-privileged, as root.
 TEST_JOBS ?= 2
+SERIAL_FILES = $(shell grep -l 'mark\.serial' tests/test_*.py)
 test: $(STAMP) $(CHROMIUM)
 	$(PY) -m pytest -q -n $(TEST_JOBS) --dist loadfile -m "not serial"
-	$(PY) -m pytest -q -m serial
+	$(if $(SERIAL_FILES),$(PY) -m pytest -q -m serial $(SERIAL_FILES))
 
 # each privileged test alone, in a pytest of its own (root; the kernel trace test also needs
 # tracefs mounted: mount -t tracefs nodev /sys/kernel/tracing; nothing here mounts it)
