@@ -1,14 +1,18 @@
 """The tests' fork server: a Python that has imported the third-party libraries the nodes use
 (numpy, scipy, pydantic, zenoh, matplotlib, ...) and forks a child for each ``python -m
-<project module> ...`` a test starts (tests/processes.py decides which, and talks to it).
+<project module> ...`` (or ``python tests/<script>.py``) a test starts (tests/processes.py decides
+which, and talks to it).
 
 Why: a fresh interpreter spends about a second importing those libraries before a node does
 anything, and the tests start a few hundred node and command-line processes. A child forked from
 here is still a separate process with its own pid, session, environment, working directory,
-stdin/stdout/stderr and exit status; it imports the project's own packages itself (none are
-loaded here: ``protocol.trace`` and ``protocol.tap`` read the environment at import) and runs the
-module as ``python -m`` would, through :func:`runpy.run_module`. ``CASCADE_TEST_FORK=0`` makes
-the tests exec a fresh interpreter for everything instead.
+stdin/stdout/stderr and exit status, and runs the module as ``python -m`` would, through
+:func:`runpy.run_module`. Of the project only the shared ``protocol`` package is loaded here
+(0.2 s a child, its pydantic models), never ``protocol.trace`` nor ``protocol.tap`` (they read
+the environment at import) and none of the nodes' packages: a child imports those itself, so a
+controller child has no actuator_node module loaded. If the preload would bring in one of those,
+the server starts again without the project preload. ``CASCADE_TEST_FORK=0`` makes the tests
+exec a fresh interpreter for everything instead.
 
 Protocol, one Unix-socket connection per child: the client sends one pickled request with its
 three standard file descriptors (SCM_RIGHTS); the server answers the child's pid (4 bytes), and
@@ -29,8 +33,13 @@ import sys
 PRELOAD = ("numpy", "numpy.linalg", "scipy.linalg", "scipy.optimize", "scipy.sparse", "scipy.spatial",
            "scipy.special", "pydantic", "msgpack", "zenoh", "threadpoolctl", "piqp", "daqp", "matplotlib",
            "matplotlib.pyplot", "tomllib", "argparse", "logging", "json", "hashlib", "hmac", "secrets")
+#: the project's shared package, loaded here too (not its modules that read the environment)
+PRELOAD_PROJECT = ("protocol", "protocol.messages", "protocol.codec", "protocol.casefile", "protocol.config",
+                   "protocol.cli", "protocol.session", "protocol.auth", "protocol.keys", "protocol.composition",
+                   "protocol.contract_store")
 #: never loaded here, so that every child imports them (and reads its environment) itself
-PROJECT = ("protocol", "controller_node", "actuator_node", "casestudy")
+NEVER = ("protocol.trace", "protocol.tap")
+NODE_PACKAGES = ("controller_node", "actuator_node", "casestudy")
 UNPACK = struct.Struct("!i")
 
 
@@ -76,7 +85,8 @@ def _exit_code(exc: SystemExit) -> int:
 
 
 def _child(req: dict, fds: list[int]) -> None:
-    """In the forked child: become the process ``python -m module args`` would be. Never returns."""
+    """In the forked child: become the process ``python -m module args`` (or ``python script
+    args``) would be. Never returns."""
     code = 1
     try:
         if req.get("new_session", True):
@@ -91,12 +101,17 @@ def _child(req: dict, fds: list[int]) -> None:
         os.environ.update(req["env"])
         os.chdir(req["cwd"])
         _stdio(bool(req["env"].get("PYTHONUNBUFFERED")))
-        sys.path[0] = os.getcwd()               # python -m puts the working directory first
-        sys.argv = [req["module"], *req["args"]]
         import runpy
 
         try:
-            runpy.run_module(req["module"], run_name="__main__", alter_sys=True)
+            if "script" in req:                 # python path/script.py: its folder first on sys.path
+                sys.path[0] = os.path.dirname(req["script"])
+                sys.argv = [req["script"], *req["args"]]
+                runpy.run_path(req["script"], run_name="__main__")
+            else:                               # python -m: the working directory first
+                sys.path[0] = os.getcwd()
+                sys.argv = [req["module"], *req["args"]]
+                runpy.run_module(req["module"], run_name="__main__", alter_sys=True)
             code = 0
         except SystemExit as exc:
             code = _exit_code(exc)
@@ -121,17 +136,21 @@ def _child(req: dict, fds: list[int]) -> None:
         os._exit(code)
 
 
-def main(path: str) -> int:
+def main(path: str, project: bool = True) -> int:
     import importlib
 
-    for name in PRELOAD:
+    for name in PRELOAD + (PRELOAD_PROJECT if project else ()):
         try:
             importlib.import_module(name)
         except ImportError:
             pass
-    loaded = sorted(m for m in sys.modules if m.split(".")[0] in PROJECT)
+    loaded = sorted(m for m in sys.modules if m in NEVER or m.split(".")[0] in NODE_PACKAGES
+                    or (not project and m.split(".")[0] == "protocol"))
     if loaded:
-        print(f"forkserver: project modules loaded by the preload: {loaded}", file=sys.stderr)
+        if project:     # the project's imports changed: start again with the third-party libraries only
+            os.execv(sys.executable, [sys.executable, __file__, path, "--no-project"])
+        print(f"forkserver: modules loaded by the preload that a child must import itself: {loaded}",
+              file=sys.stderr)
         return 1
     listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     listener.bind(path)
@@ -208,7 +227,7 @@ def main(path: str) -> int:
                 if log_path:
                     import time
 
-                    started[pid] = ([req["module"], *req["args"]], time.monotonic())
+                    started[pid] = ([req.get("module") or req["script"], *req["args"]], time.monotonic())
                 conn.sendall(UNPACK.pack(pid))
         reap()
     for pid in list(children):                  # the test process is gone: leave nothing behind
@@ -222,4 +241,4 @@ def main(path: str) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[1]))
+    sys.exit(main(sys.argv[1], "--no-project" not in sys.argv[2:]))

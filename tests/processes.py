@@ -123,30 +123,35 @@ class ForkServer:
     def pid(cls) -> int | None:
         return cls._instance.proc.pid if cls._instance is not None else None
 
-    def can_fork(self, cmd, env: dict, cwd) -> str | None:
-        """The module to run if ``cmd`` is ``python -m <project module> ...`` and ``env`` starts a
-        Python as the server's did; else None."""
-        if len(cmd) < 3 or str(cmd[0]) != sys.executable or cmd[1] != "-m":
+    def can_fork(self, cmd, env: dict, cwd) -> tuple[str, str, list[str]] | None:
+        """What to run if ``cmd`` is ``python -m <project module> ...`` ("module", name, args) or
+        ``python tests/<script>.py ...`` ("script", path, args) and ``env`` starts a Python as the
+        server's did; else None."""
+        if len(cmd) < 2 or str(cmd[0]) != sys.executable:
             return None
-        module = str(cmd[2])
-        if module.split(".")[0] not in FORK_MODULES:
+        if cmd[1] == "-m" and len(cmd) >= 3 and str(cmd[2]).split(".")[0] in FORK_MODULES:
+            target, first = ("module", str(cmd[2]), [str(a) for a in cmd[3:]]), os.path.abspath(cwd)
+        elif str(cmd[1]).endswith(".py") and Path(cmd[1]).resolve().parent == ROOT / "tests":
+            path = str(Path(cmd[1]).resolve())
+            target, first = ("script", path, [str(a) for a in cmd[2:]]), os.path.dirname(path)
+        else:
             return None
         prefixed = {v for e in (self.env, env) for v in e if v.startswith(STARTUP_PREFIXES)}
         for var in (*STARTUP_VARS, *sorted(prefixed)):
             mine, theirs = self.env.get(var), env.get(var)
-            if var == "PYTHONPATH":            # python -m puts the working directory first anyway
-                here = os.path.abspath(cwd)
-                if [p for p in _path_list(mine) if p != here] != [p for p in _path_list(theirs) if p != here]:
+            if var == "PYTHONPATH":            # sys.path[0] is the working directory (-m) or the script's
+                if [p for p in _path_list(mine) if p != first] != [p for p in _path_list(theirs) if p != first]:
                     return None
             elif (mine or None) != (theirs or None):
                 return None
-        return module
+        return target
 
-    def spawn(self, module: str, args: list[str], env: dict, cwd: str, fds: list[int], new_session: bool):
+    def spawn(self, target: tuple, env: dict, cwd: str, fds: list[int], new_session: bool):
+        kind, name, args = target
         conn = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         try:
             conn.connect(self.path)
-            body = pickle.dumps({"module": module, "args": args, "env": env, "cwd": cwd, "new_session": new_session})
+            body = pickle.dumps({kind: name, "args": args, "env": env, "cwd": cwd, "new_session": new_session})
             socket.send_fds(conn, [struct.pack("!Q", len(body))], fds)
             conn.sendall(body)
             pid = struct.unpack("!i", _recv_exactly(conn, 4, None))[0]
@@ -171,8 +176,8 @@ class ForkedPopen(subprocess.Popen):
     """A :class:`subprocess.Popen` whose child is forked by the fork server instead of exec'd:
     everything else (pipes, communicate, wait, signals, exit status) works as for Popen."""
 
-    def __init__(self, server: ForkServer, module: str, cmd, **kw):
-        self._server, self._module, self._margs = server, module, [str(a) for a in cmd[3:]]
+    def __init__(self, server: ForkServer, target: tuple, cmd, **kw):
+        self._server, self._target = server, target
         self._conn = None
         super().__init__(cmd, **kw)
 
@@ -181,7 +186,7 @@ class ForkedPopen(subprocess.Popen):
                        uid, umask, start_new_session, process_group):
         fds = [p2cread if p2cread != -1 else 0, c2pwrite if c2pwrite != -1 else 1, errwrite if errwrite != -1 else 2]
         sys.audit("subprocess.Popen", executable or args[0], args, cwd, env)
-        self.pid, self._conn = self._server.spawn(self._module, self._margs, dict(os.environ if env is None else env),
+        self.pid, self._conn = self._server.spawn(self._target, dict(os.environ if env is None else env),
                                                   os.path.abspath(cwd or os.getcwd()), fds, start_new_session)
         self._child_created = True
         self._close_pipe_fds(p2cread, p2cwrite, c2pread, c2pwrite, errread, errwrite)
@@ -256,16 +261,17 @@ class Processes:
 
     # starting
     def popen(self, cmd, *, env=None, fresh: bool = False, start_new_session: bool = True, **kw) -> subprocess.Popen:
-        """:class:`subprocess.Popen` (same arguments), owned. ``python -m <project module>`` is
-        forked from the fork server unless ``fresh`` (or CASCADE_TEST_FORK=0)."""
+        """:class:`subprocess.Popen` (same arguments), owned. ``python -m <project module>`` and
+        ``python tests/<script>.py`` are forked from the fork server unless ``fresh`` (or
+        CASCADE_TEST_FORK=0)."""
         if self not in _LIVE:
             raise RuntimeError(f"{self.name or 'Processes'} is closed")
         env = _marked(env)
         cmd = [str(c) for c in cmd] if not isinstance(cmd, (str, bytes)) else cmd
         server = None if fresh or isinstance(cmd, (str, bytes)) or set(kw) - _FORKABLE_KW else ForkServer.get()
-        module = server.can_fork(cmd, env, kw.get("cwd") or os.getcwd()) if server is not None else None
-        if module is not None:
-            p = ForkedPopen(server, module, cmd, env=env, start_new_session=start_new_session, **kw)
+        target = server.can_fork(cmd, env, kw.get("cwd") or os.getcwd()) if server is not None else None
+        if target is not None:
+            p = ForkedPopen(server, target, cmd, env=env, start_new_session=start_new_session, **kw)
         else:
             p = subprocess.Popen(cmd, env=env, start_new_session=start_new_session, **kw)
         p._cascade_group = start_new_session
