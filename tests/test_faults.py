@@ -572,11 +572,27 @@ class _FakeLockstepBench:
         self.fake = zenoh.open(make_config(None, [f"tcp/127.0.0.1:{port}"], None))
         self.ctl = zenoh_session(port)
         self.pub = self.fake.declare_publisher(KEYS.plant_state, congestion_control=zenoh.CongestionControl.BLOCK)
+        # a command still in flight when the test ends runs on_command (which puts on self.pub) in
+        # a Zenoh thread: close() waits for it, then no more run (undeclaring the publisher while
+        # a put holds it failed with "RuntimeError: Already borrowed"); put() likewise, for states
+        # sent later from another thread
+        self._lock, self._closed = threading.RLock(), False
+
+        def deliver(smp):
+            with self._lock:
+                if not self._closed:
+                    on_command(self, decode(smp.payload.to_bytes(), Command))
+
         self._entities = [
             self.fake.declare_queryable(KEYS.bench_reset, self._on_reset),
-            self.fake.declare_subscriber(KEYS.command,
-                                         lambda smp: on_command(self, decode(smp.payload.to_bytes(), Command))),
+            self.fake.declare_subscriber(KEYS.command, deliver),
         ]
+
+    def put(self, data: bytes) -> None:
+        """self.pub.put(data), unless closed."""
+        with self._lock:
+            if not self._closed:
+                self.pub.put(data)
 
     def state(self, loop_id: str, k: int, key: str | None = None, seq: int | None = None) -> bytes:
         """The state at k (x_p = 0) of loop ``loop_id`` with the next sequence number (or ``seq``),
@@ -596,6 +612,8 @@ class _FakeLockstepBench:
                                                   auth=state_tag(self.key, lid, 100, 0, 0.0, [0.0, 0.0], None))))
 
     def close(self) -> None:
+        with self._lock:
+            self._closed = True
         for e in [*self._entities, self.pub]:
             e.undeclare()
         self.ctl.close()
@@ -844,7 +862,7 @@ def test_polling_sleeps_once_the_bench_is_slow():
 
     key = new_session_key()
     fb = _FakeLockstepBench(key, lambda fb, cmd: threading.Timer(
-        0.04, lambda: fb.pub.put(fb.state(cmd.loop_id, cmd.k + 1))).start())
+        0.04, lambda: fb.put(fb.state(cmd.loop_id, cmd.k + 1))).start())
     ctl = fb.ctl
     zb = ZenohBench(ctl, KEYS, timeout=2, busy_poll=0.002)
     zb.bind("controller", key)
