@@ -27,14 +27,15 @@ $(CHROMIUM): | $(STAMP)
 	command -v chromium >/dev/null || (command -v apt-get >/dev/null && (apt-get install -y -q chromium >/dev/null 2>&1 || (apt-get update -q >/dev/null 2>&1 && apt-get install -y -q chromium >/dev/null 2>&1))) || true
 	touch $(CHROMIUM)
 
-# two workers (pytest-xdist, one test file per worker at a time), then alone the tests marked
+# two workers (pytest-xdist, one test file per worker at a time, the longest files first: conftest's
+# FILE_SECONDS), then alone the tests marked
 # serial (they assert a timing bound that the other worker's load would blur; only the files that
 # have any are collected); TEST_JOBS=1: serial. Tests marked privileged (they change the machine:
 # kernel trace settings, network namespaces) are skipped here: make test-privileged, as root.
 TEST_JOBS ?= 2
 SERIAL_FILES = $(shell grep -l 'mark\.serial' tests/test_*.py)
 test: $(STAMP) $(CHROMIUM)
-	$(PY) -m pytest -q -n $(TEST_JOBS) --dist loadfile -m "not serial"
+	$(PY) -m pytest -q -n $(TEST_JOBS) --dist loadfile --no-loadscope-reorder -m "not serial"
 	$(if $(SERIAL_FILES),$(PY) -m pytest -q -m serial $(SERIAL_FILES))
 
 # each privileged test alone, in a pytest of its own (root; the kernel trace test also needs

@@ -118,6 +118,27 @@ def module_procs(request):
         yield owner
 
 
+# --- the order of the files: the longest first ---------------------------------------------------------
+# make test hands whole files to two xdist workers (--dist loadfile --no-loadscope-reorder), in
+# collection order, each to the first worker free. The longest going first, the last ones are
+# short and the two workers end together (xdist's own reordering, by number of tests, sent
+# test_shipped_cases, 12 tests and ~50 s, among the last). Seconds measured on two cores (make
+# test, 2 workers); a file not listed counts as short. A hint only: any order runs the same tests.
+FILE_SECONDS = {
+    "test_shipped_cases.py": 50, "test_disclosure.py": 41, "test_faults.py": 39, "test_intersample.py": 38,
+    "test_codec.py": 26, "test_sessions.py": 25, "test_fuzz.py": 25, "test_invariance.py": 21,
+    "test_case_study.py": 18, "test_implicit.py": 18, "test_nodes.py": 17, "test_polytope.py": 15,
+    "test_load.py": 13, "test_cli.py": 12, "test_substitution.py": 12, "test_view.py": 12,
+    "test_switching_loop.py": 11, "test_config_fuzz.py": 11, "test_cases_over_zenoh.py": 11,
+    "test_composition.py": 10, "test_deploy.py": 10, "test_security.py": 10, "test_privacy.py": 9,
+    "test_select.py": 8, "test_error_sets.py": 6,
+}
+
+
+def pytest_collection_modifyitems(session, config, items):
+    items.sort(key=lambda item: -FILE_SECONDS.get(item.path.name, 0))      # stable: a file stays whole
+
+
 # --- tests that change the machine run only when asked for ------------------------------------------
 
 def pytest_runtest_setup(item):
