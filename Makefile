@@ -17,11 +17,14 @@ CHROMIUM := $(VENV)/.chromium
 all: test
 
 # (the pip that comes with Python 3.11+ installs this editable project as it is: no upgrade first;
-# it byte-compiles what it installs one file at a time, compileall on every core is 5 s faster)
+# it byte-compiles what it installs one file at a time, compileall on every core is 5 s faster;
+# the project's own packages too: where PYTHONDONTWRITEBYTECODE is set, every node and command-line
+# process would compile them again, a stale .pyc is simply not used)
+PACKAGES := protocol actuator_node controller_node casestudy
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --no-compile -e '.[test]'
-	$(PY) -m compileall -q -j 0 $(VENV)/lib >/dev/null || true     # (pip skips what does not compile, too)
+	$(PY) -m compileall -q -j 0 $(VENV)/lib $(PACKAGES) >/dev/null || true     # (pip skips what does not compile, too)
 	touch $(STAMP)
 
 # the live view's browser test (tests/test_view.py) needs Chromium: the Debian package, when apt-get exists
