@@ -22,14 +22,13 @@ from helpers import (  # noqa: F401
     ROOT,
     ControllerSession,
     actuator,
-    controller,
     genuine_state,
     wait_alive,
     zenoh_session,
 )
 from helpers import ask as ask_bytes
 
-from casestudy.processes import free_port, start_actuator, stop
+from casestudy.processes import free_port
 from controller_node.core.monitor import ContractMonitor
 from controller_node.core.mpc.target import TargetCalculator
 from controller_node.core.negotiation import negotiate
@@ -121,12 +120,12 @@ def test_actuator_fault_during_negotiation_times_out_with_retries(actuator, how)
         s.close()
 
 
-def test_controller_process_exits_clearly_when_actuator_freezes(actuator, tmp_path):
+def test_controller_process_exits_clearly_when_actuator_freezes(procs, actuator, tmp_path):
     proc, port = actuator()
     obs = zenoh_session(port)
     seen = threading.Event()
     sub = obs.liveliness().declare_subscriber(KEYS.any_controller_liveliness, lambda s: seen.set())
-    ctl = controller(port, tmp_path, "--timeout", "0.4", "--retries", "1", "--wait", "5")
+    ctl = procs.controller(port, tmp_path, "--timeout", "0.4", "--retries", "1", "--wait", "5")
     try:
         assert seen.wait(20), "controller never declared its liveliness token"
         os.kill(proc.pid, signal.SIGSTOP)
@@ -142,11 +141,11 @@ def test_controller_process_exits_clearly_when_actuator_freezes(actuator, tmp_pa
 
 # --- closed-loop faults (real-time bench: a loop lasts 10 s of wall clock) ---------------------
 
-def test_actuator_killed_during_closed_loop(actuator, tmp_path):
+def test_actuator_killed_during_closed_loop(procs, actuator, tmp_path):
     proc, port = actuator("--realtime")
     obs = zenoh_session(port)
     states = Recorder(obs, KEYS.plant_state)
-    ctl = controller(port, tmp_path, "--designs", "nominal", "--timeout", "2", "--retries", "0")
+    ctl = procs.controller(port, tmp_path, "--designs", "nominal", "--timeout", "2", "--retries", "0")
     try:
         assert states.wait(lambda it: any(isinstance(m, PlantState) and m.k >= 3 for m in it))
         proc.kill()
@@ -163,13 +162,13 @@ def test_actuator_killed_during_closed_loop(actuator, tmp_path):
     assert any("liveliness" in e for e in doc["events"])
 
 
-def test_controller_killed_during_closed_loop(actuator, tmp_path):
+def test_controller_killed_during_closed_loop(procs, actuator, tmp_path):
     proc, port = actuator("--realtime")
     obs = zenoh_session(port)
     states = Recorder(obs, KEYS.plant_state)
     events = Recorder(obs, KEYS.events, text=True)
     tap_file = tmp_path / "controller-tap.jsonl"
-    ctl = controller(port, tmp_path, "--designs", "nominal", env={"CASCADE_WIRE_TAP": str(tap_file)})
+    ctl = procs.controller(port, tmp_path, "--designs", "nominal", env={"CASCADE_WIRE_TAP": str(tap_file)})
     try:
         assert states.wait(lambda it: any(m.k >= 3 for m in it))
         loop_id = states.items[-1].loop_id
@@ -435,36 +434,37 @@ def test_controller_never_computes_on_a_stale_state():
 
 # --- restart -------------------------------------------------------------------------------------
 
-def test_restart_resumes_the_same_contract_or_refuses_loudly(actuator, tmp_path):
+def test_restart_resumes_the_same_contract_or_refuses_loudly(procs, actuator, tmp_path):
     a_dir, c_dir = tmp_path / "actuator", tmp_path / "controller"
     proc, port = actuator("--state-dir", str(a_dir))
     args = ("--designs", "robust", "--contract-deg", "0.3", "--state-dir", str(c_dir))
-    r = controller(port, tmp_path / "r1", *args)
+    r = procs.controller(port, tmp_path / "r1", *args)
     out, err = r.communicate(timeout=120)
     assert r.returncode == 0, err
     stored_a = json.loads((a_dir / "contract.json").read_text())
     stored_c = json.loads((c_dir / "contract.json").read_text())
     assert stored_a["contract_id"] == stored_c["contract_id"]
     # the actuator restarts (same state dir): both sides resume the same contract
-    assert stop(proc) == 0
+    assert procs.stop(proc) == 0
     proc2, port2 = actuator("--state-dir", str(a_dir))
-    r = controller(port2, tmp_path / "r2", *args)
+    r = procs.controller(port2, tmp_path / "r2", *args)
     out, err = r.communicate(timeout=120)
     assert r.returncode == 0, err
     doc = json.loads((tmp_path / "r2" / "summary.json").read_text())
     assert any("resumed contract" in e for e in doc["events"])
     assert doc["runs"][0]["violations"] == 0 and doc["runs"][0]["negotiation_rounds"] == 1
     # an actuator that lost its state: the controller refuses, loudly
-    assert stop(proc2) == 0
+    assert procs.stop(proc2) == 0
     _, port3 = actuator("--state-dir", str(tmp_path / "fresh"))
-    r = controller(port3, tmp_path / "r3", *args)
+    r = procs.controller(port3, tmp_path / "r3", *args)
     out, err = r.communicate(timeout=120)
     assert r.returncode == 4 and "holds none" in err and "contract.json" in err
     # an actuator that holds a different contract: refused as well
     other = tmp_path / "other"
-    r = controller(port3, tmp_path / "r4", "--designs", "robust", "--contract-deg", "0.2", "--state-dir", str(other))
+    r = procs.controller(port3, tmp_path / "r4", "--designs", "robust", "--contract-deg", "0.2",
+                         "--state-dir", str(other))
     assert r.wait(120) == 0
-    r = controller(port3, tmp_path / "r5", *args)
+    r = procs.controller(port3, tmp_path / "r5", *args)
     out, err = r.communicate(timeout=120)
     assert r.returncode == 4 and "holds" in err and "refusing" in err
 
@@ -540,15 +540,15 @@ def test_actuator_rejects_or_clamps_commands_that_breach_the_contract(actuator, 
         s.close()
 
 
-def test_controller_flags_an_actuator_slower_than_declared(tmp_path):
+def test_controller_flags_an_actuator_slower_than_declared(procs, tmp_path):
     """The bench simulates a slower actuator than the one the error sets were declared from."""
     port = free_port()
-    proc = start_actuator(port, ACTUATOR, CASE, extra=["--bench-actuator", str(SLOW)])
+    proc = procs.start_actuator(port, ACTUATOR, CASE, extra=["--bench-actuator", str(SLOW)])
     try:
-        r = controller(port, tmp_path, "--designs", "robust", "--contract-deg", "0.3")
+        r = procs.controller(port, tmp_path, "--designs", "robust", "--contract-deg", "0.3")
         out, err = r.communicate(timeout=120)
     finally:
-        assert stop(proc) == 0
+        assert procs.stop(proc) == 0
     assert r.returncode == 0, err
     doc = json.loads((tmp_path / "summary.json").read_text())
     mon = doc["runs"][0]["contract_monitor"]
@@ -557,14 +557,14 @@ def test_controller_flags_an_actuator_slower_than_declared(tmp_path):
     assert "breached the contract" in err
 
 
-def test_controller_monitor_is_quiet_when_the_contract_holds(tmp_path):
+def test_controller_monitor_is_quiet_when_the_contract_holds(procs, tmp_path):
     port = free_port()
-    proc = start_actuator(port, ACTUATOR, CASE)
+    proc = procs.start_actuator(port, ACTUATOR, CASE)
     try:
-        r = controller(port, tmp_path, "--designs", "robust", "--contract-deg", "0.5")
+        r = procs.controller(port, tmp_path, "--designs", "robust", "--contract-deg", "0.5")
         out, err = r.communicate(timeout=120)
     finally:
-        assert stop(proc) == 0
+        assert procs.stop(proc) == 0
     assert r.returncode == 0, err
     mon = json.loads((tmp_path / "summary.json").read_text())["runs"][0]["contract_monitor"]
     assert mon["breaches"] == 0 and 0.5 < mon["worst_ratio"] <= 1.0
@@ -589,11 +589,27 @@ class _FakeLockstepBench:
         self.fake = zenoh.open(make_config(None, [f"tcp/127.0.0.1:{port}"], None))
         self.ctl = zenoh_session(port)
         self.pub = self.fake.declare_publisher(KEYS.plant_state, congestion_control=zenoh.CongestionControl.BLOCK)
+        # a command still in flight when the test ends runs on_command (which puts on self.pub) in
+        # a Zenoh thread: close() waits for it, then no more run (undeclaring the publisher while
+        # a put holds it failed with "RuntimeError: Already borrowed"); put() likewise, for states
+        # sent later from another thread
+        self._lock, self._closed = threading.RLock(), False
+
+        def deliver(smp):
+            with self._lock:
+                if not self._closed:
+                    on_command(self, decode(smp.payload.to_bytes(), Command))
+
         self._entities = [
             self.fake.declare_queryable(KEYS.bench_reset, self._on_reset),
-            self.fake.declare_subscriber(KEYS.command,
-                                         lambda smp: on_command(self, decode(smp.payload.to_bytes(), Command))),
+            self.fake.declare_subscriber(KEYS.command, deliver),
         ]
+
+    def put(self, data: bytes) -> None:
+        """self.pub.put(data), unless closed."""
+        with self._lock:
+            if not self._closed:
+                self.pub.put(data)
 
     def state(self, loop_id: str, k: int, key: str | None = None, seq: int | None = None) -> bytes:
         """The state at k (x_p = 0) of loop ``loop_id`` with the next sequence number (or ``seq``),
@@ -613,6 +629,8 @@ class _FakeLockstepBench:
                                                   auth=state_tag(self.key, lid, 100, 0, 0.0, [0.0, 0.0], None))))
 
     def close(self) -> None:
+        with self._lock:
+            self._closed = True
         for e in [*self._entities, self.pub]:
             e.undeclare()
         self.ctl.close()
@@ -862,7 +880,7 @@ def test_polling_sleeps_once_the_bench_is_slow():
 
     key = new_session_key()
     fb = _FakeLockstepBench(key, lambda fb, cmd: threading.Timer(
-        0.04, lambda: fb.pub.put(fb.state(cmd.loop_id, cmd.k + 1))).start())
+        0.04, lambda: fb.put(fb.state(cmd.loop_id, cmd.k + 1))).start())
     ctl = fb.ctl
     zb = ZenohBench(ctl, KEYS, timeout=2, busy_poll=0.002)
     zb.bind("controller", key)

@@ -15,7 +15,7 @@ The oracles:
 * every query gets exactly one reply within its timeout (5 s for the valid requests, as the
   controller's default; 10 s for fuzz payloads; the maximum latency is printed). An error reply is an
   ``ErrorReply`` with a code of ``ErrorCode``, never ``INTERNAL``, and one line of text. When the
-  payload does not decode as the key's request (``protocol.decode``, the spec), the code and request
+  payload does not decode as the key's request (``protocol.codec.decode``, the spec), the code and request
   id are the decoder's. A payload that does decode is a valid request and gets the answer a model of
   the node (:class:`NodeOracle`) says it must: an ``ErrorSetReply`` equal to the in-process
   ``error_sets`` reference; a ``SwitchBoundsReply`` that answers the request, its rows equal to the
@@ -87,7 +87,7 @@ from actuator_node.node.bench_service import (
     LOOPS_KEPT,
     SESSIONS_KEPT,
 )
-from casestudy.processes import free_port, start_actuator, stop
+from casestudy.processes import free_port
 from protocol.auth import command_tag, request_tag, state_tag, tag_ok
 from protocol.codec import (
     MAX_PAYLOAD_BYTES,
@@ -122,7 +122,7 @@ from protocol.messages import (
     SwitchBoundsRequest,
 )
 
-from helpers import ACTUATOR, CASE, controller, genuine_state, wait_alive, zenoh_session
+from helpers import ACTUATOR, CASE, genuine_state, wait_alive, zenoh_session
 
 KEYS = Keys()
 TIMEOUT = 5.0            # per query, as the controller uses it (and for every valid request here)
@@ -393,17 +393,17 @@ def payloads(templates: list[dict], pack=_pack):
 # --------------------------------------------------------------------------------- helpers
 
 @pytest.fixture(scope="module")
-def node():
+def node(module_procs):
     """A real actuator node; at the end it must stop on SIGTERM with status 0 and no traceback."""
     port = free_port()
-    proc = start_actuator(port, ACTUATOR, CASE)
+    proc = module_procs.start_actuator(port, ACTUATOR, CASE)
     err: list[str] = []
     threading.Thread(target=lambda: err.extend(proc.stderr), daemon=True).start()   # never let the pipe fill
     s = zenoh_session(port)
     wait_alive(s, KEYS.liveliness)
     yield proc, s, port
     s.close()
-    status = stop(proc)
+    status = module_procs.stop(proc)
     time.sleep(0.2)
     text = "".join(err)
     assert status == 0, f"actuator-node exited with {status}: {text[-2000:]}"
@@ -1435,8 +1435,8 @@ def test_fuzz_command_subscriber(node, oracle):
 
 # --------------------------------------------------------------------------- controller node
 
-def _controller(port: int, out) -> subprocess.Popen:
-    return controller(port, out, "--designs", "nominal", "--wait", "30")
+def _controller(procs, port: int, out) -> subprocess.Popen:
+    return procs.controller(port, out, "--designs", "nominal", "--wait", "30")
 
 
 def _nominal_run(proc: subprocess.Popen, out) -> dict:
@@ -1452,9 +1452,9 @@ COMPARED = ("violations", "max_constraint_ratio", "intersample_max_ratio", "max_
             "bench_contract_breaches", "bench_foreign_commands")
 
 
-def test_fuzz_controller_subscribers(node, tmp_path):
+def test_fuzz_controller_subscribers(procs, node, tmp_path):
     proc, s, port = node
-    clean = _nominal_run(_controller(port, tmp_path / "clean"), tmp_path / "clean")
+    clean = _nominal_run(_controller(procs, port, tmp_path / "clean"), tmp_path / "clean")
     assert clean["violations"] == 2 and clean["max_equilibrium_yaw_rate"] == pytest.approx(0.2852, rel=1e-3)
     assert clean["forged_states_dropped"] == 0 and clean["bench_foreign_commands"] == 0
 
@@ -1542,7 +1542,7 @@ def test_fuzz_controller_subscribers(node, tmp_path):
                         forged.append(time.monotonic())
                     time.sleep(0.0005)
 
-        ctl = _controller(port, out)
+        ctl = _controller(procs, port, out)
         flooder = threading.Thread(target=flood, daemon=True)
         flooder.start()
         try:
@@ -1606,11 +1606,11 @@ def _get_one(session, key, payload, timeout=TIMEOUT):
     return replies, time.perf_counter() - t0
 
 
-def test_regression_overflowing_requests_do_not_starve_valid_ones():
+def test_regression_overflowing_requests_do_not_starve_valid_ones(procs):
     """Fixed: an overflowing channel is refused at once (the exponential is checked), not after a
     horizon loop of ~1.5 s, so a burst of them cannot make a valid request time out."""
     port = free_port()
-    proc = start_actuator(port, ACTUATOR, CASE)
+    proc = procs.start_actuator(port, ACTUATOR, CASE)
     s = zenoh_session(port)
     try:
         wait_alive(s, KEYS.liveliness)

@@ -34,16 +34,17 @@ def _oracle(act, A_p, B_p, ts, du, cells, per_cell=40, T=400):
     A_e = np.zeros((n_p + n_a, n_p + n_a))
     A_e[:n_p, :n_p], A_e[:n_p, n_p:], A_e[n_p:, n_p:] = A_p, B_p @ act.C, act.A
     Abar = expm(act.A * ts)
-    P = [np.linalg.matrix_power(Abar, t) @ act.G for t in range(T)]
+    P = np.stack([np.linalg.matrix_power(Abar, t) @ act.G for t in range(T)])     # (T, n_a, m)
     K_a = np.diag(act.gain_diagonal)
     bx, bu = np.zeros((cells, n_p)), np.zeros((cells, m))
     for c in range(cells):
         for tau in np.linspace(c * ts / cells, (c + 1) * ts / cells, per_cell):
             X = expm(A_e * tau)[:, n_p:]
-            bx[c] = np.maximum(bx[c], sum(np.abs(X[:n_p] @ Pt) for Pt in P) @ du)
+            # sum over t of |X P_t| (and of |C X P_t| from t = 1), every t's matrix product at once
+            bx[c] = np.maximum(bx[c], np.abs(X[:n_p] @ P).sum(axis=0) @ du)
             S = K_a - act.C @ X[n_p:] @ act.G
             lam = np.clip(np.diag(S) / act.gain_diagonal, 0.0, 1.0)
-            su = np.abs(S - K_a @ np.diag(lam)) + sum(np.abs(act.C @ X[n_p:] @ Pt) for Pt in P[1:])
+            su = np.abs(S - K_a @ np.diag(lam)) + np.abs(act.C @ X[n_p:] @ P[1:]).sum(axis=0)
             bu[c] = np.maximum(bu[c], su @ du / np.abs(act.gain_diagonal))
     return bx, bu
 
@@ -105,9 +106,9 @@ def test_bad_cells_are_refused_with_a_config_error():
 
 # ------------------------------------------------------------------ the design, against the truth
 # one contract per case where a case is slow (maglev, quadruple tank: ~8 s a contract); every
-# contract of the vehicle and the servo
-PLAN = [("vehicle_steering", i) for i in range(5)] + [("servo", i) for i in range(3)] + \
-       [("maglev", 2), ("quadruple_tank", 2)]
+# contract of the servo; every contract of the vehicle too, in tests/test_case_study.py (its
+# reproduction runs the five robust-intersample designs on this 40-point grid: not twice)
+PLAN = [("servo", i) for i in range(3)] + [("maglev", 2), ("quadruple_tank", 2)]
 
 
 @pytest.mark.parametrize("name,i", PLAN)
@@ -214,26 +215,25 @@ def test_intersample_bounds_over_zenoh_match_the_model_and_refuse_bad_requests(a
         s2.close()
 
 
-def test_intersample_design_over_zenoh_two_processes(tmp_path):
+def test_intersample_design_over_zenoh_two_processes(procs, tmp_path):
     """``controller-node run --designs robust-intersample`` against a real actuator process: the
     bounds cross the wire, the contract is accepted with the reply's issuer tag, and the truth
     (the actuator's bench) stays within every limit between samples."""
     import json
-    import subprocess
     import sys
 
-    from casestudy.processes import free_port, node_env, start_actuator, stop
+    from casestudy.processes import free_port, node_env
 
     case, act = ROOT / "cases" / "servo.toml", ROOT / "cases" / "servo_actuator.toml"
     port = free_port()
-    proc = start_actuator(port, act, case, extra=["--id", "servo"])
+    proc = procs.start_actuator(port, act, case, extra=["--id", "servo"])
     try:
-        r = subprocess.run([sys.executable, "-m", "controller_node", "run", "--plant", str(case), "--connect",
-                            f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0", "--out", str(tmp_path),
-                            "--id", "servo", "--designs", "robust-intersample", "--contract", "10"],
-                           env=node_env(), capture_output=True, text=True, timeout=240)
+        r = procs.run([sys.executable, "-m", "controller_node", "run", "--plant", str(case), "--connect",
+                       f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0", "--out", str(tmp_path),
+                       "--id", "servo", "--designs", "robust-intersample", "--contract", "10"],
+                      env=node_env(), capture_output=True, text=True, timeout=240)
     finally:
-        assert stop(proc) == 0
+        assert procs.stop(proc) == 0
     assert r.returncode == 0, r.stderr
     (run,) = json.loads((tmp_path / "summary.json").read_text())["runs"]
     assert run["design"] == "robust-intersample" and run["intersample_guarantee"] is True
