@@ -21,10 +21,12 @@ all: test
 # the project's own packages too: where PYTHONDONTWRITEBYTECODE is set, every node and command-line
 # process would compile them again, a stale .pyc is simply not used)
 PACKAGES := protocol actuator_node controller_node casestudy
+# not byte-compiled: what no test or node imports (the libraries' own tests, the installers; 4 s)
+NO_COMPILE := /(tests?|pip|setuptools|pkg_resources|_distutils_hack|pygments)/
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --no-compile -e '.[test]'
-	$(PY) -m compileall -q -j 0 $(VENV)/lib $(PACKAGES) >/dev/null || true     # (pip skips what does not compile, too)
+	$(PY) -m compileall -q -j 0 -x '$(NO_COMPILE)' $(VENV)/lib $(PACKAGES) >/dev/null || true     # (pip skips what does not compile, too)
 	touch $(STAMP)
 
 # the live view's browser test (tests/test_view.py) needs Chromium: the Debian package, when apt-get exists

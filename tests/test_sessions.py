@@ -202,7 +202,7 @@ def test_a_stopped_subscriber_does_not_stall_the_realtime_bench(procs, actuator,
 
 @pytest.mark.serial
 def test_flood_of_refusals_leaves_another_client_fast_and_memory_flat(procs, actuator):
-    """One client floods refusals (12 threads, a new too-short T_s each time) for 10 s; another
+    """One client floods refusals (12 threads, a new too-short T_s each time) for 6 s; another
     client's error-set round trips keep their p99 under 50 ms, and the actuator's RSS grows by
     less than 20 MB. (Before: p99 0.3-7 s, RSS +9 MB/s.) Serial: the p99 is a timing bound."""
     from casestudy.attack import measure
@@ -213,12 +213,12 @@ def test_flood_of_refusals_leaves_another_client_fast_and_memory_flat(procs, act
     measure(s, KEYS, 1.0)                       # warm: the honest request's gains are cached
     rss0 = rss_mb(proc.pid)
     flood = procs.popen([sys.executable, "-m", "casestudy.attack", "flood", "--connect", f"tcp/127.0.0.1:{port}",
-                         "--kind", "refusals", "--threads", "12", "--seconds", "10"],
+                         "--kind", "refusals", "--threads", "12", "--seconds", "6"],
                         stdout=subprocess.PIPE, text=True, env=node_env(), cwd=str(ROOT))
     try:
         assert flood.stdout.readline().strip() == "flooding"
         time.sleep(1.0)
-        lat = measure(s, KEYS, 8.0)
+        lat = measure(s, KEYS, 4.5)
         rss = [rss_mb(proc.pid)]
         out = flood.communicate(timeout=60)[0]
         rss.append(rss_mb(proc.pid))

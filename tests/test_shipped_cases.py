@@ -21,10 +21,11 @@ def result(request, tmp_path_factory):
     name = request.param
     out = tmp_path_factory.mktemp(name)
     # a composite case (several suppliers) resolves to its suppliers' files: actuator None
-    # the paper's designs; robust-intersample and switching have their own tests on every case
-    # (tests/test_intersample.py, tests/test_switching_loop.py), which keeps CI short
-    doc = reproduce(out, *resolve_case(ROOT / "cases" / f"{name}.toml", None), substeps=10,
-                    designs=("robust", "nominal"))
+    # the robust design, which carries the guarantee; robust-intersample and switching have their
+    # own tests on every case (tests/test_intersample.py, tests/test_switching_loop.py); the
+    # nominal design (no guarantee to check, the same records) only on the vehicle case
+    # (tests/test_case_study.py) and in make demo: 13 s less CI
+    doc = reproduce(out, *resolve_case(ROOT / "cases" / f"{name}.toml", None), substeps=10, designs=("robust",))
     return name, out, doc
 
 
