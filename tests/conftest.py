@@ -126,7 +126,7 @@ def module_procs(request):
 # test, 2 workers); a file not listed counts as short. A hint only: any order runs the same tests.
 FILE_SECONDS = {
     "test_shipped_cases.py": 50, "test_resume.py": 50, "test_disclosure.py": 41, "test_faults.py": 39, "test_intersample.py": 38,
-    "test_codec.py": 26, "test_sessions.py": 25, "test_fuzz.py": 25, "test_invariance.py": 21,
+    "test_codec.py": 26, "test_sessions.py": 40, "test_fuzz.py": 25, "test_invariance.py": 21,
     "test_case_study.py": 18, "test_implicit.py": 18, "test_nodes.py": 17, "test_polytope.py": 15,
     "test_load.py": 13, "test_cli.py": 12, "test_substitution.py": 12, "test_view.py": 12,
     "test_switching_loop.py": 11, "test_config_fuzz.py": 11, "test_cases_over_zenoh.py": 11,

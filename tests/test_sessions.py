@@ -166,11 +166,11 @@ def test_only_the_owners_token_marks_controller_lost(actuator, tmp_path):
     s.close()
 
 
-@pytest.mark.serial
 def test_a_stopped_subscriber_does_not_stall_the_realtime_bench(procs, actuator, tmp_path):
     """A peer subscribes to the plant states, the events and the commands, then is SIGSTOPped for
-    the whole loop: the real-time loop keeps its period (no missed command, no late period of a
-    whole T_s) and the controller exits 0."""
+    the whole loop: the real-time loop keeps its period (no missed command, at most two periods
+    late by more than 10 % of T_s) and the controller exits 0. Not serial: a late period is 30 ms
+    here, and with both cores kept busy by two other processes it had none (2 runs)."""
     proc, port = actuator("--realtime")
     code = ("import sys, time, zenoh; sys.path.insert(0, %r)\n"
             "from protocol.session import make_config\n"
