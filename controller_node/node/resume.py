@@ -60,16 +60,20 @@ def stored_contract(port, state_dir, fp: str | None = None) -> tuple[str, dict] 
     if stored is None:
         return None
     cid, content = stored
+    _check_held(port, cid, f"contract {cid[:12]} in {state_dir}", "the actuator", f"{state_dir}/contract.json")
+    return cid, content
+
+
+def _check_held(port, mine: str, stored: str, peer: str, where: str) -> None:
+    """:class:`ContractNotShared` unless ``peer`` (its ``port``) holds contract ``mine``."""
     try:
         held = port.current_contract()
     except RemoteError as exc:
-        raise ContractNotShared(f"this controller stored contract {cid[:12]} in {state_dir}, but the actuator holds "
-                                f"none ({exc}); remove {state_dir}/contract.json to renegotiate") from None
-    if held != cid:
-        raise ContractNotShared(f"this controller stored contract {cid[:12]} in {state_dir}, but the actuator holds "
-                                f"{held[:12]}; refusing to run on a contract the other side does not share "
-                                f"(remove {state_dir}/contract.json to renegotiate)")
-    return cid, content
+        raise ContractNotShared(f"this controller stored {stored}, but {peer} holds none ({exc}); remove {where} "
+                                "to renegotiate") from None
+    if held != mine:
+        raise ContractNotShared(f"this controller stored {stored}, but {peer} holds {held[:12]}; refusing to run on "
+                                f"a contract the other side does not share (remove {where} to renegotiate)")
 
 
 def resume(case: CaseConfig, kind: DesignKind, reply: ErrorSetReply, decl: Declaration, basis: Basis | None = None,
@@ -154,15 +158,8 @@ def stored_composite(port, state_dir, fp: str) -> StoredComposite | None:
                                 "renegotiate")
     for part, terms in zip(port.parts, acc.parts):
         mine = content_hash(terms.reply)
-        try:
-            held = part.port.current_contract()
-        except RemoteError as exc:
-            raise ContractNotShared(f"this controller stored a contract with supplier {part.id!r} in {where}, but the "
-                                    f"supplier holds none ({exc}); remove {where} to renegotiate") from None
-        if held != mine:
-            raise ContractNotShared(f"this controller stored contract {mine[:12]} with supplier {part.id!r} in "
-                                    f"{where}, but the supplier holds {held[:12]}; refusing to run on a contract the "
-                                    f"other side does not share (remove {where} to renegotiate)")
+        _check_held(part.port, mine, f"contract {mine[:12]} with supplier {part.id!r} in {where}", "the supplier",
+                    where)
     return StoredComposite(cid, acc, design, method)
 
 
