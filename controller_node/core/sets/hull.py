@@ -25,10 +25,15 @@ from scipy.spatial import HalfspaceIntersection, QhullError
 from .base import ABS_TOL, EMPTY_TOL, NO_LIMITS, RADIUS_CAP, ZERO_TOL, LimitExceeded, PolytopeError, WorkLimits
 
 __all__ = ["Reduced", "fourier_motzkin", "prefilter", "chebyshev", "lp_max", "qhull_reduce", "lp_reduce",
-           "interval_reduce", "dedupe", "sorted_groups", "QHULL_CHUNK"]
+           "interval_reduce", "dedupe", "sorted_groups", "QHULL_CHUNK", "QHULL_MAX_DIM"]
 
 #: rows per qhull call when a large row set is reduced in chunks (the third fallback).
 QHULL_CHUNK = 20_000
+#: qhull is not run above this dimension: its halfspace intersection enumerates the vertices,
+#: and a set as simple as K (boxes on outputs, inputs and Delta u) has up to 2^n of them (issue 19:
+#: K of a 14-state plant with 2 inputs, 18 dimensions, took 45 s and 1.1 GB in qhull). Above it the
+#: reduction is one LP per row (:func:`lp_reduce`), polynomial in the size.
+QHULL_MAX_DIM = 8
 
 
 class Reduced(NamedTuple):
@@ -200,6 +205,8 @@ def qhull_reduce(A: np.ndarray, b: np.ndarray, cheb, limits: WorkLimits = NO_LIM
     (point, slack). None where qhull cannot run."""
     c, r = cheb
     n = A.shape[1]
+    if n > QHULL_MAX_DIM:
+        return None
     if r <= EMPTY_TOL or n < 2 or A.shape[0] <= n:
         if n == 1 and r > EMPTY_TOL:
             return interval_reduce(A, b)
@@ -238,7 +245,8 @@ def lp_reduce(A: np.ndarray, b: np.ndarray, limits: WorkLimits = NO_LIMITS) -> t
     Bounded: rows outside the bounding box (2 n LPs) are dropped first, at most
     ``limits.max_lp_rows`` rows are taken, and the clock is checked before every LP."""
     n = A.shape[1]
-    what = f"LP-per-row redundancy removal of {A.shape[0]} rows in R^{n} (qhull failed)"
+    what = (f"LP-per-row redundancy removal of {A.shape[0]} rows in R^{n} "
+            f"({'above QHULL_MAX_DIM' if n > QHULL_MAX_DIM else 'qhull failed'})")
     if A.shape[0] > 4 * n:
         limits.check_time(what)
         hi = np.array([lp_max(A, b, e) for e in np.eye(n)])
