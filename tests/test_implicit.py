@@ -371,7 +371,9 @@ def test_empty_when_error_sets_too_large():
     cs = build_constraints(model, case.y_max, -case.u_max, case.u_max, du, [0.3, 0.3], [0.001])
     res = implicit_rci(cs, case.Q, case.R, progress=False)
     assert res.empty and not res.certified and res.method == "implicit"
-    assert "inner approximation empty" in res.note and "exact" in res.note
+    # an empty inner approximation is no proof: "no certificate found", with the blocking row
+    assert not res.proven_empty and res.blocking is not None and res.blocking.ratio > 1
+    assert "no certificate found" in res.note and "exact" in res.note and "needs sigma_inf" in res.note
     assert res.C.is_empty()
     with pytest.raises(ValueError, match="non-empty"):
         TubeMPC(cs, res, case.Q, case.R)

@@ -70,8 +70,10 @@ def cmd_rci(args) -> int:
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     lifted = res.C.is_lifted
-    doc = {"outcome": "empty" if res.empty else "certified", "rci_method": res.method, "note": res.note,
-           "empty": res.empty, "certified": bool(res.certified), "iterations": res.iterations,
+    # "empty": the set computed is empty; "proven_empty": C itself is (the exact set), otherwise
+    # the outcome is "no_certificate" (an empty inner approximation proves nothing about C)
+    doc = {"outcome": ("empty" if res.proven_empty else "no_certificate") if res.empty else "certified",
+           "rci_method": res.method, "note": res.note, "empty": res.empty, "proven_empty": res.proven_empty, "certified": bool(res.certified), "iterations": res.iterations,
            # JSON has no infinity: the margin of an empty set (-inf) is written as null
            "margin": res.margin if math.isfinite(res.margin) else None, "seconds": res.seconds,
            "state": list(case.plant.state_names) + [f"v_{u}" for u in case.plant.input_names]}

@@ -128,7 +128,7 @@ class ViewStore:
                 self._rounds.append({"negotiation": self._negotiation, "round": self._round_no() + 1,
                                      "t": round(time.time() - self._t0, 3)})
                 r = self._rounds[-1]
-            C_empty = attempt.outcome is Outcome.EMPTY
+            C_empty = attempt.outcome in (Outcome.EMPTY, Outcome.NO_CERTIFICATE)
             r.update({"du_max": _f(attempt.du_max), "W_x": _f(attempt.W_x), "W_u": _f(attempt.W_u),
                       "state": "done", "accepted": bool(attempt.accepted), "outcome": str(attempt.reason),
                       "C_empty": C_empty if attempt.rci_facets or C_empty else None,

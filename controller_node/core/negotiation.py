@@ -89,7 +89,14 @@ class ActuatorPort(Protocol):
 
 
 class NegotiationError(RuntimeError):
-    """No acceptable contract in the sequence, or the actuator's answers are unusable."""
+    """No acceptable contract in the sequence, or the actuator's answers are unusable.
+
+    ``outcome`` is the last round's :class:`Outcome` (None when no round ended, e.g. a malformed
+    answer) and ``attempts`` the rounds that ended, so callers need not read the message."""
+
+    def __init__(self, message: str, outcome: "Outcome | None" = None, attempts: tuple = ()):
+        super().__init__(message)
+        self.outcome, self.attempts = outcome, tuple(attempts)
 
 
 @dataclass(frozen=True, eq=False)
@@ -114,7 +121,10 @@ class Outcome(enum.StrEnum):
     ACCEPTED = "accepted"
     """C is non-empty (and holds the required equilibria, if any): the contract."""
     EMPTY = "empty"
-    """C is empty: no RCI set exists for this Delta U (the exact set), or the inner approximation is empty."""
+    """C is empty, proven: the exact maximal RCI set is empty for this Delta U."""
+    NO_CERTIFICATE = "no_certificate"
+    """No certified set found: the inner approximation is empty (its policy cannot absorb W), which
+    proves nothing about C; the reason names the method, the blocking row and by how much."""
     SHORT = "short"
     """C is non-empty but does not hold the required equilibria."""
     NO_ROOM = "no_room"
@@ -136,6 +146,8 @@ class Attempt:
     rci_seconds: float
     max_equilibrium: float
     outcome: Outcome = Outcome.FAILED
+    #: a no-certificate round: the blocking row of the implicit method (:class:`~.rci.tube_gain.Blocking`)
+    blocking: object | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -290,15 +302,20 @@ def negotiate(
             record(Attempt(du, W_x, W_u, False, f"{exc.code}: {exc}", 0, 0.0, 0.0, Outcome.FAILED))
             log.info("negotiation round %d: du_max %s: %s", len(attempts), np.array2string(du, precision=5), exc)
             if isinstance(exc, Unbounded):
-                raise NegotiationError(str(exc)) from None
+                raise NegotiationError(str(exc), Outcome.FAILED, attempts) from None
             if isinstance(exc, BudgetExceeded):
                 # a smaller Delta U rarely makes the set cheaper: stop with a clear answer
-                raise NegotiationError(f"budget exceeded in round {len(attempts)}: {exc}") from None
+                raise NegotiationError(f"budget exceeded in round {len(attempts)}: {exc}", Outcome.FAILED,
+                                       attempts) from None
             return None
         if not rci.empty and not rci.certified:
             raise NegotiationError(f"the RCI set is not certified (margin {rci.margin:.3g}); refusing it")
-        if rci.empty:
+        blocking = None
+        if rci.empty and rci.proven_empty:
             ok, reason, eq, outcome = False, "C is empty", 0.0, Outcome.EMPTY
+        elif rci.empty:
+            ok, eq, outcome, blocking = False, 0.0, Outcome.NO_CERTIFICATE, rci.blocking
+            reason = rci.note or f"no certificate found ({rci.method} method)"
         else:
             eq = rci.C.max_along(e_dir) if e_dir is not None else float("nan")
             if e_dir is not None:
@@ -309,10 +326,20 @@ def negotiate(
             else:
                 ok, reason = True, "C is non-empty"
             outcome = Outcome.ACCEPTED if ok else Outcome.SHORT
-        record(Attempt(du, W_x, W_u, ok, reason, rci.C.n_rows, rci.seconds, eq, outcome))
+        prev = attempts[-1] if attempts else None
+        record(Attempt(du, W_x, W_u, ok, reason, rci.C.n_rows, rci.seconds, eq, outcome, blocking))
         log.info("negotiation round %d: du_max %s -> W_x %s, W_u %s: %s", len(attempts),
                  np.array2string(du, precision=5), np.array2string(W_x, precision=4),
                  np.array2string(W_u, precision=4), reason)
+        if not ok and _scale_invariant(prev, attempts[-1]):
+            b0, b1 = prev.blocking, blocking
+            raise NegotiationError(
+                f"no acceptable contract: shrinking Delta U cannot cure this failure. {reason}. At du_max "
+                f"{prev.du_max.tolist()} the same row needed {b0.ratio:.4g}x its room, at {du.tolist()} "
+                f"{b1.ratio:.4g}x: W scales with Delta U, and so does that row's bound. Stopped after "
+                f"{len(attempts)} rounds instead of halving on; a contract needs another controller policy "
+                f"(rci_method, the MPC weights Q, R) or a better actuator", Outcome.NO_CERTIFICATE,
+                attempts) from None
         if not ok:
             return None
         contract = Contract(du, sp.ts, u_lo, u_hi, W_x, W_u,
@@ -327,7 +354,7 @@ def negotiate(
                 break
         if best is None:
             raise NegotiationError(f"no acceptable contract among the {len(attempts)} offer(s) of the actuator's "
-                                   f"menu tried: {attempts[-1].reason}")
+                                   f"menu tried: {attempts[-1].reason}", attempts[-1].outcome, attempts)
         contract, cs, rci = best
         return NegotiationResult(contract, cs, rci, tuple(attempts), time.perf_counter() - t0)
     scale, fail = 1.0, None
@@ -340,7 +367,8 @@ def negotiate(
         scale *= factor
     if best is None:
         raise NegotiationError(f"no acceptable contract after {len(attempts)} rounds (smallest du_max tried "
-                               f"{(du_bar * scale / factor).tolist()}): {attempts[-1].reason}")
+                               f"{(du_bar * scale / factor).tolist()}): {attempts[-1].reason}",
+                               attempts[-1].outcome, attempts)
     if strategy == "bisection" and fail is not None:
         lo_s, hi_s = scale, fail
         while hi_s - lo_s > rel_tol and len(attempts) < max_rounds:
@@ -352,6 +380,24 @@ def negotiate(
                 lo_s, best = mid, res
     contract, cs, rci = best
     return NegotiationResult(contract, cs, rci, tuple(attempts), time.perf_counter() - t0)
+
+
+#: two rounds whose blocking ratios agree to this (relative) failed for a reason the scale does not change
+SCALE_INVARIANT_TOL = 1e-3
+
+
+def _scale_invariant(prev: Attempt | None, cur: Attempt) -> bool:
+    """Both rounds found no certificate, blocked by the same row of K at the same ratio need/room
+    (to SCALE_INVARIANT_TOL) although Delta U differs: halving further only repeats it. A row
+    whose bound does not scale (an output) changes its ratio with Delta U and never matches."""
+    if prev is None or cur.outcome is not Outcome.NO_CERTIFICATE or prev.outcome is not Outcome.NO_CERTIFICATE:
+        return False
+    b0, b1 = prev.blocking, cur.blocking
+    if b0 is None or b1 is None or not (b0.row == b1.row or (b0.what == b1.what and "Delta u" in b0.what)) or not (np.isfinite(b0.ratio) and np.isfinite(b1.ratio)):
+        return False
+    if np.allclose(prev.du_max, cur.du_max, rtol=1e-9, atol=0):
+        return False
+    return abs(b0.ratio - b1.ratio) <= SCALE_INVARIANT_TOL * max(b0.ratio, b1.ratio)
 
 
 def menu_sequence(menu, ts: float, du_bar: np.ndarray) -> list[np.ndarray]:

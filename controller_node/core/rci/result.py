@@ -119,6 +119,15 @@ class RCIResult:
     method: RCIMethod = RCIMethod.EXACT
     note: str = ""         # e.g. why the automatic choice fell back
     lps: int = 0           # LPs solved (exact: the Chebyshev LPs for interior points)
+    #: why an empty inner approximation is empty (implicit method: a
+    #: :class:`~.tube_gain.Blocking`, the row its best policy could not fit and by how much)
+    blocking: object | None = None
+
+    @property
+    def proven_empty(self) -> bool:
+        """C is empty and that is proven: the exact maximal set is empty (up to the documented
+        tolerances). An empty *inner approximation* proves nothing about C ("no certificate found")."""
+        return self.empty and self.method is RCIMethod.EXACT
 
     @property
     def certified(self) -> bool:

@@ -102,21 +102,31 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import replace
 
 import numpy as np
 
 from ..constraints import ConstraintSet
-from ..model import lqr
-from ..sets.base import UnboundedError
+from ..sets.base import EMPTY_TOL, UnboundedError
 from ..sets.lifted import LiftedSet, TubePolicy
 from ..sets.lp import LPFailed
 from .result import CERT_TOL, NotCertified, RCIBudget, RCIMethod, RCIResult, SolverFailed, Unbounded
 from .tube_certificate import certify_implicit
+from .tube_gain import GainChoice, search_gain
+from .tube_response import Response, best_response
 from .tube_horizon import choose_horizon
 from .tube_prune import PRUNE_SECONDS, PRUNE_SHARE, prune
 from .tube_sets import Clock, extend, make_tube
 
-__all__ = ["implicit_rci"]
+__all__ = ["implicit_rci", "GAIN_SHARE", "HORIZON_SHARE"]
+
+#: share of the budget the choice of the tube's gain may use (:func:`.tube_gain.search_gain`)
+GAIN_SHARE = 0.3
+#: the horizon search ends by this share of the budget (with the largest N_t built: every N_t gives a
+#: certified set), leaving the rest to the pruning and the certificate
+HORIZON_SHARE = 0.45
+#: the disturbance-response LP (only where no gain has room) ends by this share of the budget
+RESPONSE_SHARE = 0.35
 
 log = logging.getLogger(__name__)
 
@@ -158,10 +168,19 @@ def implicit_rci(
         raise ValueError(f"horizon must be a positive integer or None, got {horizon!r}")
     if prune_seconds is not None and not prune_seconds >= 0:
         raise ValueError(f"prune_seconds must be >= 0 or None, got {prune_seconds!r}")
-    _, K_lqr = lqr(mdl, Qm, Rm)
-    F = -K_lqr
     try:
-        return _construct(cs, F, clock, horizon, prune_seconds, progress)
+        choice = search_gain(cs, Qm, Rm, clock.t0 + GAIN_SHARE * budget.max_seconds, clock.lp)
+        if choice.blocking is None and choice.rel_room > 0:
+            return _construct(cs, choice, clock, horizon, prune_seconds, progress)
+        # no gain has room: the disturbance response by LP (corrections T on the MPC gain's tube)
+        resp = best_response(cs, choice.F_mpc, clock.t0 + RESPONSE_SHARE * budget.max_seconds)
+        if resp is None or not resp.rel_room > EMPTY_TOL:
+            why = (f"{choice.blocking.text()} (the disturbance-response LP gave no answer in time)" if resp is None
+                   else f"with the best disturbance response of {resp.L} steps (LP, {resp.seconds:.2f} s), "
+                        f"{resp.blocking.text()}")
+            return _no_certificate(cs, clock, choice if resp is None else replace(choice, blocking=resp.blocking),
+                                   progress, why)
+        return _construct(cs, choice, clock, horizon, prune_seconds, progress, resp)
     except LPFailed as exc:
         raise SolverFailed(f"implicit RCI set: {exc}") from exc
     except UnboundedError as exc:
@@ -170,25 +189,39 @@ def implicit_rci(
         raise Unbounded(f"implicit RCI set: {exc}") from exc
 
 
-def _construct(cs: ConstraintSet, F: np.ndarray, clock: Clock, horizon: int | None, prune_seconds: float | None,
-               progress: bool) -> RCIResult:
-    """:func:`implicit_rci` for the gain F (its docstring); LP failures and unbounded LPs raise the
-    sets' errors, which it turns into RCI errors."""
+def _no_certificate(cs: ConstraintSet, clock: Clock, choice: GainChoice, progress: bool,
+                    detail: str | None = None) -> RCIResult:
+    """The empty inner approximation: no gain of the search gives the tube room. Not a proof that C
+    is empty (``RCIResult.proven_empty`` is False); the note names the blocking row and by how much."""
+    why = detail or (choice.blocking.text() if choice.blocking is not None else "no gain of the family has room")
+    tried = (f"{choice.tried} gain(s) scored" if not choice.searched or choice.tried == 1 else
+             f"{choice.tried} gains scored, the best {choice.label}")
+    note = (f"no certificate found (implicit tube; {tried}): {why}; the exact maximal C may still be "
+            f"non-empty")
+    if progress:
+        log.info("implicit RCI set: %s", note)
+    return RCIResult(C=LiftedSet.empty(cs.model.n), empty=True, iterations=0, converged=True, margin=-np.inf,
+                     seconds=clock.elapsed, history=(), method=RCIMethod.IMPLICIT, note=note, lps=clock.lp.n,
+                     blocking=choice.blocking)
+
+
+def _construct(cs: ConstraintSet, choice: GainChoice, clock: Clock, horizon: int | None, prune_seconds: float | None,
+               progress: bool, resp: Response | None = None) -> RCIResult:
+    """:func:`implicit_rci` for the chosen gain (its docstring); LP failures and unbounded LPs raise
+    the sets' errors, which it turns into RCI errors."""
     mdl = cs.model
     n = mdl.n
+    F = choice.F if resp is None else choice.F_mpc
     budget = clock.budget
-    tb = make_tube(cs, F, clock)
+    tb = make_tube(cs, F, clock, None if resp is None else resp.T)
     if isinstance(tb, str):
-        note = ("inner approximation empty (the exact maximal C may not be): " + tb)
-        if progress:
-            log.info("implicit RCI set: %s", note)
-        return RCIResult(C=LiftedSet.empty(n), empty=True, iterations=0, converged=True, margin=-np.inf,
-                         seconds=clock.elapsed, history=(), method=RCIMethod.IMPLICIT, note=note, lps=clock.lp.n)
+        return _no_certificate(cs, clock, choice, progress, tb)
 
     def grow(i):
         extend(tb, i, mdl.B, mdl.B_w)
 
-    N, stalled, history, nominal = choose_horizon(tb, cs, grow, clock, horizon, progress)
+    N, stalled, history, nominal = choose_horizon(tb, cs, grow, clock, horizon, progress,
+                                                  clock.t0 + HORIZON_SHARE * budget.max_seconds, tb.L)
     t_search = clock.elapsed
     blocks = nominal.blocks
     A_all, b_all = nominal.dense()
@@ -196,14 +229,28 @@ def _construct(cs: ConstraintSet, F: np.ndarray, clock: Clock, horizon: int | No
     left = budget.max_seconds - clock.elapsed
     p_s = PRUNE_SECONDS if prune_seconds is None else float(prune_seconds)
     keep, pst = prune(tb, N, blocks, A_all, b_all, time.perf_counter() + min(p_s, PRUNE_SHARE * max(left, 0.0)))
-    policy = TubePolicy(_frozen(F), N, _frozen(-F @ tb.x_bar), _frozen(tb.x_bar), len(blocks), A_all.shape[0])
+    w_gain = None
+    if tb.T is not None:      # z' = shift(z) + w_gain w: the corrections T_j of the first L <= N_t steps
+        w_gain = np.zeros((N * mdl.m, tb.T.shape[2]))
+        w_gain[: tb.L * mdl.m] = tb.T.reshape(tb.L * mdl.m, -1)
+    policy = TubePolicy(_frozen(F), N, _frozen(-F @ tb.x_bar), _frozen(tb.x_bar), len(blocks), A_all.shape[0],
+                        None if w_gain is None else _frozen(w_gain))
     C = LiftedSet.from_rows(A_all[keep, :n], A_all[keep, n:], b_all[keep], policy)
     clock.check_time("before the certificate")
     cert = certify_implicit(cs, C, _clock=clock)
     seconds = clock.elapsed
     lps = clock.lp.n + pst.window_lps + pst.full_lps + pst.box_lps + cert.lps
-    note = (f"tube (Chisci-Rossiter-Zappa) with the LQR gain: N_t = {N}"
-            f"{' (still growing at MAX_HORIZON)' if stalled and horizon is None else ''} "
+    if resp is not None:
+        gain = (f"the MPC weights' LQR gain and disturbance corrections over {resp.L} steps from an LP (no gain "
+                f"of {choice.tried} scored has room; LP relative room {resp.rel_room:.3g}, {resp.seconds:.2f} s)")
+    elif choice.searched:
+        gain = (f"{choice.label} (the MPC weights' gain leaves no room; {choice.tried} gains scored, relative room "
+                f"{choice.rel_room:.3g})")
+    else:
+        gain = "the LQR gain"
+    note = (f"tube (Chisci-Rossiter-Zappa) with {gain}: N_t = {N}"
+            f"{' (the horizon search reached its time share: the largest N_t built)' if nominal.truncated else ''}"
+            f"{' (still growing at MAX_HORIZON)' if stalled and horizon is None and not nominal.truncated else ''} "
             f"({len(history)} horizons tried, {t_search:.2f} s), "
             f"{len(blocks)} terminal blocks, {C.n_rows} of {A_all.shape[0]} lifted rows kept "
             f"({pst.window_lps} window + {pst.full_lps} full LPs, {pst.seconds:.2f} s"

@@ -61,7 +61,7 @@ def certify_implicit(cs: ConstraintSet, C: LiftedSet, budget: RCIBudget | None =
     """Robust invariance of the lifted set P = {(x, z) : A_x x + A_z z <= b} under its policy,
     checked by LPs and nothing of the construction but the policy (gain F, N_t, c_tail):
 
-        Delta u = F x + c_0,   z' = (c_1, .., c_{N_t-1}, c_tail),
+        Delta u = F x + c_0,   z' = (c_1, .., c_{N_t-1}, c_tail) + w_gain w,
 
     for every (x, z) in P: (x, Delta u) in K, and (A x + B Delta u + B_w w, z') in P for every w
     in the declared W_x (support function of the box). Each required row d'(x, z) <= beta is
@@ -107,7 +107,13 @@ def certify_implicit(cs: ConstraintSet, C: LiftedSet, budget: RCIBudget | None =
     D_K = np.hstack([G + H @ F, H @ E0])
     beta_K = g.copy()
     D_P = np.hstack([Ax @ Phi, Ax @ B @ E0 + Az @ S])
-    beta_P = b - Az @ tail - cs.W_x.linear_image_support(Ax, Bw)
+    if pol.w_gain is None:
+        beta_P = b - Az @ tail - cs.W_x.linear_image_support(Ax, Bw)
+    else:
+        if pol.w_gain.shape != (nz, Bw.shape[1]):
+            raise ValueError(f"the policy's w_gain has shape {pol.w_gain.shape}, want {(nz, Bw.shape[1])}")
+        # z' = S z + tail + w_gain w: the successor's rows see w through B_w and through z'
+        beta_P = b - Az @ tail - cs.W_x.linear_image_support(np.hstack([Ax, Az]), np.vstack([Bw, pol.w_gain]))
     D = np.vstack([D_K, D_P])
     beta = np.r_[beta_K, beta_P]
     labels = [f"K row {i}" for i in range(D_K.shape[0])] + [f"successor of lifted row {i}" for i in range(D_P.shape[0])]

@@ -6,6 +6,7 @@
 from __future__ import annotations
 
 import logging
+import time
 
 import numpy as np
 import piqp
@@ -29,6 +30,8 @@ GROWTH_TOL = 1e-3
 PATIENCE = 2
 #: at least this many random test directions (and their opposites) besides the axes
 RANDOM_DIRECTIONS_MIN = 12
+#: and at most this many (each costs a sparse LP per horizon tried: 10 ms at n = 23, N_t = 30)
+RANDOM_DIRECTIONS_MAX = 24
 #: largest N_t tried by the automatic choice
 MAX_HORIZON = 60
 #: PIQP's tolerances for the support LPs of the horizon search (a heuristic, never part of a proof)
@@ -49,7 +52,7 @@ def directions(n: int) -> np.ndarray:
 
 def n_random_directions(n: int) -> int:
     """How many random test directions (each with its opposite) the choice of N_t uses."""
-    return max(2 * n, RANDOM_DIRECTIONS_MIN)
+    return min(max(2 * n, RANDOM_DIRECTIONS_MIN), RANDOM_DIRECTIONS_MAX)
 
 
 def pairs(n: int) -> list[tuple[int, int]]:
@@ -120,6 +123,8 @@ class Nominal:
         self._solvers: dict[str, object] = {}
         self._dense = None
         self.lps = 0
+        #: chosen by a horizon search that reached its time share (the largest N built so far)
+        self.truncated = False
 
     def dense(self) -> tuple[np.ndarray, np.ndarray]:
         """The condensed lifted rows (unit norm) of this horizon."""
@@ -170,8 +175,12 @@ class Nominal:
         raise LPFailed(f"support LP of the horizon search failed (PIQP {status}, DAQP/HiGHS status {st})")
 
 
+class _SearchTime(Exception):
+    """The horizon search reached its share of the budget."""
+
+
 def choose_horizon(tb: Tube, cs: ConstraintSet, grow, clock: Clock, horizon: int | None,
-                    progress: bool) -> tuple[int, bool, list, Nominal]:
+                    progress: bool, deadline: float = np.inf, min_horizon: int = 0) -> tuple[int, bool, list, Nominal]:
     """(N_t, still growing, lifted rows per N tried, the nominal sets of N_t).
 
     ``horizon`` given: that N. Otherwise (see the module docstring):
@@ -185,7 +194,11 @@ def choose_horizon(tb: Tube, cs: ConstraintSet, grow, clock: Clock, horizon: int
 
     A probe stops at the first pair of directions that fails (tried first at the next probe), and
     a pair that passed at some N is not tested again above it, so a failing probe costs a few LPs.
-    The first set tried is checked for boundedness along the axes, the chosen one against REACH."""
+    The first set tried is checked for boundedness along the axes, the chosen one against REACH.
+
+    ``deadline`` (perf_counter): the search's share of the budget. Every N gives a certified RCI set
+    (N only decides how large), so a search that reaches it takes the largest N whose nominal sets
+    it has built so far (reported as "still growing") instead of failing the budget."""
     n = tb.n
     D = directions(n)
     pairs_ = pairs(n)
@@ -205,11 +218,14 @@ def choose_horizon(tb: Tube, cs: ConstraintSet, grow, clock: Clock, horizon: int
         return nominal[N]
 
     sup: dict[tuple[int, str, int], float] = {}
+    timed_out = [False]
 
     def h(N: int, which: str, k: int) -> float:
         key = (N, which, k)
         if key not in sup:
             clock.check_time(f"horizon search, N_t = {N}")
+            if time.perf_counter() > deadline and nominal and not timed_out[0]:
+                raise _SearchTime
             sup[key] = nom(N).support(D[k], which)
         return sup[key]
 
@@ -247,36 +263,50 @@ def choose_horizon(tb: Tube, cs: ConstraintSet, grow, clock: Clock, horizon: int
     if horizon is not None:
         N = int(horizon)
     else:
-        # 1. the first N = 1, 2, 4, .., MAX_HORIZON where the sandwich closes: F_top is then
-        #    within GROWTH_TOL of F_inf along every test direction
-        ok, top = tester(closed), None
-        N = 1
-        while top is None:
-            if ok(N):
-                top = N
-            elif N >= MAX_HORIZON:
-                break
-            N = min(2 * N, MAX_HORIZON)
-        sandwich = top is not None
-        top = MAX_HORIZON if top is None else top
-        # 2. the shortest horizon whose set is as large as F_top, by bisection (R_N converges
-        #    slowly where a mode is unstable, F_N often much sooner)
-        ok, lo, N = tester(near(top)), 0, top
-        while N - lo > 1:
-            mid = (lo + N) // 2
-            if ok(mid):
-                N = mid
-            else:
-                lo = mid
-        stalled = not sandwich and N > MAX_HORIZON - PATIENCE
-        # 3. PATIENCE steps more (as many as the old criterion's small steps in a row): the set
-        #    can still grow a little along directions that were not tested
-        N = min(N + PATIENCE, MAX_HORIZON)
-        if progress:
-            log.debug("implicit RCI: N_t = %d (sandwich %s at %d) after %d horizons tried (%s), %d LPs", N,
-                      "closed" if sandwich else "open", top, len(nominal), ", ".join(str(k) for k in nominal),
-                      sum(v.lps for v in nominal.values()))
+        def search() -> tuple[int, bool]:
+            # 1. the first N = 1, 2, 4, .., MAX_HORIZON where the sandwich closes: F_top is then
+            #    within GROWTH_TOL of F_inf along every test direction
+            ok, top = tester(closed), None
+            N = 1
+            while top is None:
+                if ok(N):
+                    top = N
+                elif N >= MAX_HORIZON:
+                    break
+                N = min(2 * N, MAX_HORIZON)
+            sandwich = top is not None
+            top = MAX_HORIZON if top is None else top
+            # 2. the shortest horizon whose set is as large as F_top, by bisection (R_N converges
+            #    slowly where a mode is unstable, F_N often much sooner)
+            ok, lo, N = tester(near(top)), 0, top
+            while N - lo > 1:
+                mid = (lo + N) // 2
+                if ok(mid):
+                    N = mid
+                else:
+                    lo = mid
+            stalled = not sandwich and N > MAX_HORIZON - PATIENCE
+            # 3. PATIENCE steps more (as many as the old criterion's small steps in a row): the set
+            #    can still grow a little along directions that were not tested
+            N = min(N + PATIENCE, MAX_HORIZON)
+            if progress:
+                log.debug("implicit RCI: N_t = %d (sandwich %s at %d) after %d horizons tried (%s), %d LPs", N,
+                          "closed" if sandwich else "open", top, len(nominal), ", ".join(str(k) for k in nominal),
+                          sum(v.lps for v in nominal.values()))
+            return N, stalled
+
+        try:
+            N, stalled = search()
+        except _SearchTime:
+            N, stalled, timed_out[0] = max(nominal), True, True
+            log.info("implicit RCI: the horizon search reached its share of the budget; N_t = %d, the "
+                     "largest horizon built (the set is certified as any other, only possibly smaller)", N)
+    # the corrections of a disturbance response must fall inside the plan (tube_response: L <= N_t)
+    N = max(N, int(min_horizon))
+    truncated = timed_out[0]
+    timed_out[0] = True        # the deadline is for the search only
     final = nom(N)
+    final.truncated = truncated
     if horizon is None:
         hx = np.array([h(N, "F", k) for k in range(2 * n)])
         raise_if_too_large(cs, -hx[n:], hx[:n], reach, "lifted")

@@ -89,11 +89,26 @@ class Tube:
     x_bar: np.ndarray
     g_bar: np.ndarray        # g - G x_bar
     room: float              # min_r (g - G xbar - sigma_inf)_r
+    #: the corrections T_i of :mod:`.tube_response` (L x m x n_w; None: the fixed-gain tube) and the
+    #: response delta_i they give (n x n_w each, grown with the lists above)
+    T: np.ndarray | None = None
+    delta: list | None = None
+
+    @property
+    def L(self) -> int:
+        """Steps with a correction (0 for the fixed-gain tube): N_t must be at least this."""
+        return 0 if self.T is None else self.T.shape[0]
+
+    def response_row(self, i: int) -> np.ndarray:
+        """M delta_i + H T_i: the rows' response at step i to a unit disturbance (T given)."""
+        R = self.M @ self.delta[i]
+        return R + self.H @ self.T[i] if i < self.L else R
 
 
-def make_tube(cs: ConstraintSet, F: np.ndarray, clock: Clock) -> Tube | str:
+def make_tube(cs: ConstraintSet, F: np.ndarray, clock: Clock, T: np.ndarray | None = None) -> Tube | str:
     """Powers, the tightening's limit sigma_inf and the terminal equilibrium xbar; a message
-    instead when no equilibrium has room for sigma_inf (the inner approximation is empty)."""
+    instead when no equilibrium has room for sigma_inf (the inner approximation is empty).
+    ``T``: the corrections of :mod:`.tube_response` (sigma from the corrected response)."""
     mdl = cs.model
     n, m = mdl.n, mdl.m
     Phi = mdl.A + mdl.B @ F
@@ -106,14 +121,28 @@ def make_tube(cs: ConstraintSet, F: np.ndarray, clock: Clock) -> Tube | str:
     W = Box(cs.W_x.center, cs.W_x.half * (1.0 + W_INFLATION))
     MPhi, MPhiB, sigma = [M], [M @ mdl.B], [np.zeros_like(g)]
     # sigma_inf: sum until the terms are negligible; the tail of a Schur matrix decays geometrically
-    Pk = np.eye(n)
     s = np.zeros_like(g)
-    for i in range(100_000):
-        term = W.linear_image_support(M @ Pk, mdl.B_w)
-        s = s + term
-        Pk = Phi @ Pk
-        if i > n and np.max(np.abs(term)) <= 1e-15 * max(1.0, float(np.max(np.abs(s)))):
-            break
+    delta = None
+    if T is None:
+        Pk = np.eye(n)
+        for i in range(100_000):
+            term = W.linear_image_support(M @ Pk, mdl.B_w)
+            s = s + term
+            Pk = Phi @ Pk
+            if i > n and np.max(np.abs(term)) <= 1e-15 * max(1.0, float(np.max(np.abs(s)))):
+                break
+    else:
+        # delta_0 = B_w, delta_{i+1} = Phi delta_i + B T_i (T_i = 0 for i >= L)
+        I_w = np.eye(mdl.B_w.shape[1])
+        delta = [mdl.B_w.copy()]
+        d = delta[0]
+        for i in range(100_000):
+            corr = i < T.shape[0]
+            term = W.linear_image_support(M @ d + H @ T[i] if corr else M @ d, I_w)
+            s = s + term
+            d = Phi @ d + mdl.B @ T[i] if corr else Phi @ d
+            if i > T.shape[0] + n and np.max(np.abs(term)) <= 1e-15 * max(1.0, float(np.max(np.abs(s)))):
+                break
     sigma_inf = s
     # the terminal equilibrium: the origin if it has room, else the one with the most room
     E = null_space(mdl.A - np.eye(n))
@@ -133,9 +162,11 @@ def make_tube(cs: ConstraintSet, F: np.ndarray, clock: Clock) -> Tube | str:
         x_bar, room = best_x, best_t
     if not room > EMPTY_TOL:
         r = int(np.argmin(g - G @ x_bar - sigma_inf))
-        return (f"row {r} of K: the disturbance response under the LQR gain needs sigma_inf = "
-                f"{sigma_inf[r]:.4g} but the best equilibrium leaves only {g[r] - G[r] @ x_bar:.4g}")
-    return Tube(n, m, F, Phi, M, H, g, MPhi, MPhiB, sigma, W, x_bar, g - G @ x_bar, room)
+        return (f"row {r} of K: the disturbance response {'under the LQR gain' if T is None else 'with corrections'} "
+                f"needs sigma_inf = {sigma_inf[r]:.4g} but the best equilibrium leaves only {g[r] - G[r] @ x_bar:.4g}")
+    tb = Tube(n, m, F, Phi, M, H, g, MPhi, MPhiB, sigma, W, x_bar, g - G @ x_bar, room, T,
+              None if T is None else delta[:1])
+    return tb
 
 
 def extend(tb: Tube, upto: int, B: np.ndarray, B_w: np.ndarray) -> None:
@@ -143,7 +174,12 @@ def extend(tb: Tube, upto: int, B: np.ndarray, B_w: np.ndarray) -> None:
     sigma_{i+1} = sigma_i + h_{Phi^i B_w W}(rows of M), the support of one more step of E_j."""
     while len(tb.MPhi) <= upto:
         i = len(tb.MPhi) - 1
-        tb.sigma.append(tb.sigma[i] + tb.W.linear_image_support(tb.MPhi[i], B_w))
+        if tb.T is None:
+            tb.sigma.append(tb.sigma[i] + tb.W.linear_image_support(tb.MPhi[i], B_w))
+        else:
+            tb.sigma.append(tb.sigma[i] + tb.W.linear_image_support(tb.response_row(i), np.eye(B_w.shape[1])))
+            nxt_d = tb.Phi @ tb.delta[i]
+            tb.delta.append(nxt_d + B @ tb.T[i] if i < tb.L else nxt_d)
         nxt = tb.MPhi[i] @ tb.Phi
         tb.MPhi.append(nxt)
         tb.MPhiB.append(nxt @ B)

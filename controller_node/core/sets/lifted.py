@@ -24,7 +24,10 @@ class TubePolicy:
     and the tail c_j = c_tail for j >= N_t (so z' = (c_1, .., c_{N_t-1}, c_tail) after a step).
 
     ``x_bar`` is the terminal equilibrium, ``terminal_blocks`` the t*+1 blocks of S, ``rows_unpruned``
-    the lifted rows before redundancy removal."""
+    the lifted rows before redundancy removal. ``w_gain`` (N_t m x n_w; None: zero) corrects the
+    shifted offsets by the disturbance of the step, z' = (c_1, .., c_{N_t-1}, c_tail) + w_gain w
+    (the responses of :mod:`controller_node.core.rci.tube_response`; w = x+ - A x - B Delta u is
+    known after the step, but only the certificate needs it: the MPC re-optimises z)."""
 
     gain: np.ndarray
     horizon: int
@@ -32,6 +35,7 @@ class TubePolicy:
     x_bar: np.ndarray
     terminal_blocks: int
     rows_unpruned: int
+    w_gain: np.ndarray | None = None
 
     @property
     def m(self) -> int:
