@@ -331,15 +331,13 @@ def negotiate(
         log.info("negotiation round %d: du_max %s -> W_x %s, W_u %s: %s", len(attempts),
                  np.array2string(du, precision=5), np.array2string(W_x, precision=4),
                  np.array2string(W_u, precision=4), reason)
-        if not ok and _scale_invariant(prev, attempts[-1]):
-            b0, b1 = prev.blocking, blocking
+        invariant = None if ok else _scale_invariant(prev, attempts[-1])
+        if invariant:
             raise NegotiationError(
-                f"no acceptable contract: shrinking Delta U cannot cure this failure. {reason}. At du_max "
-                f"{prev.du_max.tolist()} the same row needed {b0.ratio:.4g}x its room, at {du.tolist()} "
-                f"{b1.ratio:.4g}x: W scales with Delta U, and so does that row's bound. Stopped after "
-                f"{len(attempts)} rounds instead of halving on; a contract needs another controller policy "
-                f"(rci_method, the MPC weights Q, R) or a better actuator", Outcome.NO_CERTIFICATE,
-                attempts) from None
+                f"no acceptable contract: shrinking Delta U cannot cure this failure. {reason}. {invariant}. "
+                f"Stopped after {len(attempts)} rounds instead of halving on; a contract needs another "
+                f"controller policy (rci_method, the MPC weights Q, R) or a better actuator",
+                Outcome.NO_CERTIFICATE, attempts) from None
         if not ok:
             return None
         contract = Contract(du, sp.ts, u_lo, u_hi, W_x, W_u,
@@ -386,18 +384,36 @@ def negotiate(
 SCALE_INVARIANT_TOL = 1e-3
 
 
-def _scale_invariant(prev: Attempt | None, cur: Attempt) -> bool:
-    """Both rounds found no certificate, blocked by the same row of K at the same ratio need/room
-    (to SCALE_INVARIANT_TOL) although Delta U differs: halving further only repeats it. A row
-    whose bound does not scale (an output) changes its ratio with Delta U and never matches."""
+def _scale_invariant(prev: Attempt | None, cur: Attempt) -> str | None:
+    """Why halving Delta U further cannot cure a no-certificate failure, or None. Two rounds without
+    a certificate, and either
+
+    * W scaled with Delta U between them (W_x and W_u by the same factor as du_max) and the method's
+      best relative room for the rows whose bound scales with Delta U alone (the |Delta u_j| <=
+      du_j rows: ``Blocking.limit``) is negative: every other row gains room as Delta U shrinks,
+      these never do, so no smaller Delta U of this sequence can give a certificate; or
+    * the same row of K blocked both rounds at the same ratio need/room (to SCALE_INVARIANT_TOL).
+
+    A row whose bound does not scale (an output) changes its ratio with Delta U and never matches."""
     if prev is None or cur.outcome is not Outcome.NO_CERTIFICATE or prev.outcome is not Outcome.NO_CERTIFICATE:
-        return False
+        return None
     b0, b1 = prev.blocking, cur.blocking
-    if b0 is None or b1 is None or not (b0.row == b1.row or (b0.what == b1.what and "Delta u" in b0.what)) or not (np.isfinite(b0.ratio) and np.isfinite(b1.ratio)):
-        return False
-    if np.allclose(prev.du_max, cur.du_max, rtol=1e-9, atol=0):
-        return False
-    return abs(b0.ratio - b1.ratio) <= SCALE_INVARIANT_TOL * max(b0.ratio, b1.ratio)
+    if b0 is None or b1 is None or np.allclose(prev.du_max, cur.du_max, rtol=1e-9, atol=0):
+        return None
+    f = cur.du_max / prev.du_max
+    linear = (np.allclose(f, f[0], rtol=1e-9, atol=0)
+              and np.allclose(cur.W_x, f[0] * prev.W_x, rtol=1e-6, atol=1e-300)
+              and np.allclose(cur.W_u, f[0] * prev.W_u, rtol=1e-6, atol=1e-300))
+    if linear and np.isfinite(b1.limit) and b1.limit < -SCALE_INVARIANT_TOL:
+        return (f"W scaled with Delta U (x{f[0]:g} from du_max {prev.du_max.tolist()} to {cur.du_max.tolist()}), "
+                f"and the rows |Delta u| <= du_max alone, whose bounds scale too, need {1 - b1.limit:.4g}x "
+                f"their room with the best policy found: every smaller Delta U gives the same")
+    same_row = b0.row == b1.row or (b0.what == b1.what and "Delta u" in b0.what)
+    if same_row and np.isfinite(b0.ratio) and np.isfinite(b1.ratio) and \
+            abs(b0.ratio - b1.ratio) <= SCALE_INVARIANT_TOL * max(b0.ratio, b1.ratio):
+        return (f"at du_max {prev.du_max.tolist()} the same row needed {b0.ratio:.4g}x its room, at "
+                f"{cur.du_max.tolist()} {b1.ratio:.4g}x: W scales with Delta U, and so does that row's bound")
+    return None
 
 
 def menu_sequence(menu, ts: float, du_bar: np.ndarray) -> list[np.ndarray]:

@@ -103,4 +103,5 @@ class RCIPlanner:
             raise ValueError("the implicit RCI set needs the MPC weights Q and R (its LQR gain)")
         res = implicit_rci(cs, self.Q, self.R, budget=replace(self.budget, max_seconds=max(left, 1e-3)),
                            progress=self.progress)
-        return replace(res, note=self.fell_back or "implicit inner approximation requested")
+        why = self.fell_back or "implicit inner approximation requested"
+        return replace(res, note=f"{why}; {res.note}" if res.note else why)

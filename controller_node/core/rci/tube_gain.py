@@ -35,7 +35,7 @@ When no gain of the family has room, the best one's blocking row is reported
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.linalg import null_space
@@ -47,7 +47,7 @@ from ..sets.lp import LPCount
 from ..sets.polytope import Box
 from .result import W_INFLATION, RCIError, Unbounded
 
-__all__ = ["Blocking", "GainChoice", "search_gain", "sigma_inf", "relative_room", "describe_row", "DETUNE_EXPONENTS",
+__all__ = ["Blocking", "GainChoice", "search_gain", "sigma_inf", "relative_room", "describe_row", "scaling_rows", "scaling_room", "DETUNE_EXPONENTS",
            "SIGMA_MAX_TERMS", "SCORE_TOL", "PATIENCE"]
 
 #: R is scaled by 10^k for these k (both weight families)
@@ -70,6 +70,10 @@ class Blocking:
     what: str
     need: float
     room: float
+    #: the best relative room the method found for the rows of K whose bound scales with Delta U
+    #: (the |Delta u_j| <= du_j rows) alone: what any smaller Delta U can at most give when W
+    #: scales with Delta U; <= 0 means shrinking cannot cure the failure (nan: not computed)
+    limit: float = float("nan")
 
     @property
     def ratio(self) -> float:
@@ -94,6 +98,7 @@ class GainChoice:
     seconds: float
     searched: bool          # False: the MPC gain had room, no search
     F_mpc: np.ndarray | None = None     # the MPC weights' gain (the response LP starts from it)
+    limit: float = float("nan")         # the best relative room of the scaling rows alone (Blocking.limit)
 
 
 def describe_row(cs: ConstraintSet, r: int) -> str:
@@ -157,6 +162,24 @@ def sigma_inf(cs: ConstraintSet, F: np.ndarray, W: Box | None = None, deadline: 
     return None
 
 
+def scaling_rows(cs: ConstraintSet) -> np.ndarray:
+    """The rows of K whose bound scales with Delta U: |Delta u_j| <= du_j (only Delta u entries)."""
+    n = cs.model.n
+    A = cs.K.A
+    tol = 1e-12 * max(1.0, float(np.max(np.abs(A))))
+    return np.flatnonzero(np.all(np.abs(A[:, :n]) <= tol, axis=1) & np.any(np.abs(A[:, n:]) > tol, axis=1))
+
+
+def scaling_room(cs: ConstraintSet, sig: np.ndarray) -> float:
+    """The relative room of the scaling rows alone, min_r (g_r - sigma_r) / |g_r| (no equilibrium
+    enters: these rows have no x part)."""
+    rows = scaling_rows(cs)
+    if not rows.size:
+        return np.inf
+    g = cs.K.b[rows]
+    return float(np.min((g - sig[rows]) / np.maximum(np.abs(g), 1e-300)))
+
+
 def relative_room(cs: ConstraintSet, sig: np.ndarray, count: LPCount) -> tuple[float, Blocking]:
     """rho (module docstring) for the tightening ``sig`` and the blocking row at its optimum."""
     mdl = cs.model
@@ -213,6 +236,7 @@ def search_gain(cs: ConstraintSet, Q: np.ndarray, R: np.ndarray, deadline: float
     if rho0 > EMPTY_TOL:
         return GainChoice(F0, "the MPC weights' LQR gain", rho0, 1, None, time.perf_counter() - t0, False, F0)
     best = (rho0, F0, "the MPC weights' LQR gain", blk0)
+    limit = scaling_room(cs, sig0) if sig0 is not None else -np.inf
     families = [("MPC", Q, R)]
     bry = _bryson(cs)
     if bry is not None:
@@ -236,9 +260,13 @@ def search_gain(cs: ConstraintSet, Q: np.ndarray, R: np.ndarray, deadline: float
             if sig is None:
                 continue
             rho, blk = relative_room(cs, sig, count)
+            limit = max(limit, scaling_room(cs, sig))
             worse = worse + 1 if rho <= fam_best else 0
             fam_best = max(fam_best, rho)
             if rho > best[0]:
                 best = (rho, -Kk, f"LQR gain of the {name} weights with R x 10^{k:g}", blk)
     rho, F, label, blk = best
-    return GainChoice(F, label, rho, tried, None if rho > EMPTY_TOL else blk, time.perf_counter() - t0, True, F0)
+    if blk is not None:
+        blk = replace(blk, limit=limit)
+    return GainChoice(F, label, rho, tried, None if rho > EMPTY_TOL else blk, time.perf_counter() - t0, True, F0,
+                      limit)

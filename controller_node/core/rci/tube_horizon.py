@@ -15,7 +15,7 @@ import scipy.sparse as sp
 from ..constraints import ConstraintSet
 from ..sets.lp import LPFailed, normalise_rows
 from .result import Unbounded
-from .tube_sets import REACH, Clock, Tube, check_bounded, lifted_rows, raise_if_too_large, terminal_blocks
+from .tube_sets import Clock, Tube, check_bounded, lifted_rows, raise_if_too_large, terminal_blocks
 
 __all__ = ["Nominal", "choose_horizon", "directions", "pairs", "n_random_directions", "GROWTH_TOL", "PATIENCE",
            "MAX_HORIZON", "RANDOM_DIRECTIONS_MIN", "SEARCH_EPS"]
@@ -170,7 +170,7 @@ class Nominal:
         if st == 3 and which == "R":
             return np.inf
         if st == 3:
-            check_bounded(self.cs, *self.dense(), self.n, self.clock)
+            check_bounded(self.cs, *self.dense(), self.n, self.clock, self.tb.reach)
             raise Unbounded("the lifted set is unbounded in a direction that must be bounded")
         raise LPFailed(f"support LP of the horizon search failed (PIQP {status}, DAQP/HiGHS status {st})")
 
@@ -205,7 +205,7 @@ def choose_horizon(tb: Tube, cs: ConstraintSet, grow, clock: Clock, horizon: int
     B = cs.model.B
     nominal: dict[int, Nominal] = {}
     history: list[int] = []
-    reach = REACH * float(np.max(np.abs(cs.K.b)))
+    reach = tb.reach
 
     def nom(N: int) -> Nominal:
         if N not in nominal:
@@ -214,7 +214,7 @@ def choose_horizon(tb: Tube, cs: ConstraintSet, grow, clock: Clock, horizon: int
             nominal[N] = Nominal(tb, N, blocks, B, clock, cs)
             history.append(nominal[N].rows)
             if len(nominal) == 1:
-                check_bounded(cs, *nominal[N].dense(), n, clock)
+                check_bounded(cs, *nominal[N].dense(), n, clock, tb.reach)
         return nominal[N]
 
     sup: dict[tuple[int, str, int], float] = {}

@@ -36,7 +36,7 @@ by :mod:`.tube_certificate`, which checks robust invariance under the policy inc
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -45,7 +45,7 @@ from scipy.optimize import linprog
 
 from ..constraints import ConstraintSet
 from .result import W_INFLATION
-from .tube_gain import Blocking, describe_row
+from .tube_gain import Blocking, describe_row, scaling_rows
 
 __all__ = ["Response", "best_response", "response_lp", "response_lengths", "MAX_RESPONSE", "TAIL_TERMS"]
 
@@ -66,6 +66,7 @@ class Response:
     rows: int
     seconds: float
     status: str
+    limit: float = float("nan")     # Blocking.limit: the LP's room for the scaling rows alone
 
 
 #: the longest response tried (the LP's size grows with L^2)
@@ -115,7 +116,9 @@ def best_response(cs: ConstraintSet, F: np.ndarray, deadline: float) -> Response
     deadline): the first answer with room, else the best one (None if the LP never answered)."""
     best = None
     for L in response_lengths(cs):
-        if time.perf_counter() > deadline:
+        left = deadline - time.perf_counter()
+        # a longer L costs about 4x the last LP (its size grows with L^2); keep time for the limit LP
+        if left <= 0 or (best is not None and 5.0 * best.seconds > left):
             break
         r = response_lp(cs, F, deadline, L)
         if r is None:
@@ -123,13 +126,21 @@ def best_response(cs: ConstraintSet, F: np.ndarray, deadline: float) -> Response
         if best is None or r.rel_room > best.rel_room:
             best = r
         if r.rel_room > 0:
-            break
+            return best
+    if best is not None and scaling_rows(cs).size:
+        # no room: what could a smaller Delta U give? The same LP with the scaling rows alone
+        lim = response_lp(cs, F, deadline, best.L, only_scaling=True)
+        if lim is not None:
+            best = replace(best, limit=lim.rel_room, blocking=replace(best.blocking, limit=lim.rel_room))
     return best
 
 
-def response_lp(cs: ConstraintSet, F: np.ndarray, deadline: float, L: int) -> Response | None:
+def response_lp(cs: ConstraintSet, F: np.ndarray, deadline: float, L: int, only_scaling: bool = False
+                ) -> Response | None:
     """T maximising the tube's relative room for the gain F and L corrections (module docstring);
-    None when the LP gives no answer before ``deadline`` (perf_counter) or F does not stabilise."""
+    None when the LP gives no answer before ``deadline`` (perf_counter) or F does not stabilise.
+    ``only_scaling``: the room of the rows whose bound scales with Delta U alone (the limit of
+    what shrinking Delta U can give when W scales with it)."""
     t0 = time.perf_counter()
     mdl = cs.model
     n, m = mdl.n, mdl.m
@@ -210,7 +221,8 @@ def response_lp(cs: ConstraintSet, F: np.ndarray, deadline: float, L: int) -> Re
         rhs.append((-sgn * dL0).ravel())
         nrow += n * nw
     # room: G_r E y + sum_{i,k} a_{i,rep(r),k} + sum_{j,k} tau_{r,j} b_{j,k} + t s_r <= g_r
-    for r in range(nr):
+    room_rows = scaling_rows(cs) if only_scaling else range(nr)
+    for r in room_rows:
         pr = pos[int(rep[r])]
         ac = oa + (np.arange(L)[:, None] * R + pr) * nw + np.arange(nw)[None, :]
         add(np.full(ac.size, nrow), ac, np.ones(ac.size))

@@ -19,15 +19,15 @@ from ..sets.polytope import Box
 from .result import W_INFLATION, BudgetExceeded, NotConverged, RCIBudget, RCIError, Unbounded
 
 __all__ = ["Clock", "Tube", "make_tube", "extend", "terminal_blocks", "raise_if_too_large", "check_bounded",
-           "lifted_rows", "MAX_TERMINAL_BLOCKS", "RED_TOL", "REACH"]
+           "lifted_rows", "reach_limit", "MAX_TERMINAL_BLOCKS", "RED_TOL", "REACH"]
 
 #: largest number of terminal blocks (S is finitely determined long before for Schur Phi)
 MAX_TERMINAL_BLOCKS = 2000
 #: a row is dropped only when its maximum over the set is below its bound by at least this
 #: (rows are unit-norm, so this is a distance); strictly redundant rows can be dropped together.
 RED_TOL = 1e-9
-#: a set reaching further than REACH * max_i |b_i| of K's unit rows along a state counts as
-#: unbounded (:mod:`.exact` uses ARTIFICIAL_REACH * ARTIFICIAL_BOX = 0.5 * 1e3 for the exact set);
+#: a set reaching further than REACH * max_i |b_i| of K's unit rows, divided by how weakly the
+#: constraints observe the state (:func:`reach_limit`), along a state counts as unbounded (:mod:`.exact` uses ARTIFICIAL_REACH * ARTIFICIAL_BOX = 0.5 * 1e3 for the exact set);
 #: beyond it the LPs lose their accuracy, and the exact C is unbounded or as large anyway.
 REACH = 500.0
 
@@ -93,6 +93,8 @@ class Tube:
     #: response delta_i they give (n x n_w each, grown with the lists above)
     T: np.ndarray | None = None
     delta: list | None = None
+    #: the reach beyond which a set of this tube counts as unbounded (:func:`reach_limit`)
+    reach: float = np.inf
 
     @property
     def L(self) -> int:
@@ -166,7 +168,28 @@ def make_tube(cs: ConstraintSet, F: np.ndarray, clock: Clock, T: np.ndarray | No
                 f"needs sigma_inf = {sigma_inf[r]:.4g} but the best equilibrium leaves only {g[r] - G[r] @ x_bar:.4g}")
     tb = Tube(n, m, F, Phi, M, H, g, MPhi, MPhiB, sigma, W, x_bar, g - G @ x_bar, room, T,
               None if T is None else delta[:1])
+    tb.reach = reach_limit(cs, M, Phi)
     return tb
+
+
+def reach_limit(cs: ConstraintSet, M: np.ndarray, Phi: np.ndarray) -> float:
+    """REACH * max|b| / min(1, s_min), s_min the smallest singular value of the unit rows of
+    M Phi^k, k < n: how weakly K's rows observe the state through the closed loop over n steps.
+    A state that the constraints see only through a small gain (the difference of two slow lags
+    on one output, issue 19's distillation column: s_min ~ 0.006) is bounded by them only at
+    a large value, and that is no sign of unboundedness. Where the rows observe every state
+    (s_min >= 1) this is REACH * max|b|, as before; s_min is floored at 1e-6 (beyond that the
+    LPs lose their accuracy, and the set is unbounded or as large anyway)."""
+    n = M.shape[1]
+    blocks, P = [], M
+    for _ in range(n):
+        blocks.append(P)
+        P = P @ Phi
+    O = np.vstack(blocks)
+    nr = np.linalg.norm(O, axis=1)
+    O = O[nr > 1e-300] / nr[nr > 1e-300, None]
+    s_min = float(np.linalg.svd(O, compute_uv=False)[-1]) if O.shape[0] >= n else 0.0
+    return REACH * float(np.max(np.abs(cs.K.b))) / max(min(1.0, s_min), 1e-6)
 
 
 def extend(tb: Tube, upto: int, B: np.ndarray, B_w: np.ndarray) -> None:
@@ -195,7 +218,7 @@ def terminal_blocks(tb: Tube, N: int, grow, clock: Clock, cs: ConstraintSet) -> 
     A0, b0, _ = normalise_rows(tb.MPhi[0], tb.g_bar - tb.sigma[N])
     blocks = [(0, np.arange(A0.shape[0]))]
     A_T, b_T = A0, b0
-    reach = REACH * float(np.max(np.abs(cs.K.b)))
+    reach = tb.reach
 
     def box_of(A, b):
         bx = _box(A, b, clock)      # None while T_t is unbounded (K need not bound x)
@@ -255,11 +278,11 @@ def raise_if_too_large(cs: ConstraintSet, lo: np.ndarray, hi: np.ndarray, reach:
            for j in range(lo.size) for sgn, v in ((1.0, hi[j]), (-1.0, -lo[j])) if not v < reach]
     if bad:
         raise Unbounded(f"the implicit RCI set ({what}) is unbounded or reaches beyond {reach:.3g} "
-                        f"({REACH:g} times K's largest bound) along {', '.join(bad)}: the constraints "
+                        f"({REACH:g} times K's largest bound, over how weakly K observes the state) along {', '.join(bad)}: the constraints "
                         f"do not bound these states; add output or state constraints")
 
 
-def check_bounded(cs: ConstraintSet, A: np.ndarray, b: np.ndarray, n: int, clock: Clock) -> None:
+def check_bounded(cs: ConstraintSet, A: np.ndarray, b: np.ndarray, n: int, clock: Clock, reach: float) -> None:
     """Unbounded naming the states along which the lifted set's projection is unbounded (or
     reaches beyond REACH times K's largest bound)."""
     hi, lo = np.empty(n), np.empty(n)
@@ -269,7 +292,7 @@ def check_bounded(cs: ConstraintSet, A: np.ndarray, b: np.ndarray, n: int, clock
         hi[j] = clock.lp.solve(A, b, d)[1]
         d[j] = -1.0
         lo[j] = -clock.lp.solve(A, b, d)[1]
-    raise_if_too_large(cs, lo, hi, REACH * float(np.max(np.abs(cs.K.b))), "lifted")
+    raise_if_too_large(cs, lo, hi, reach, "lifted")
 
 
 def lifted_rows(tb: Tube, N: int, blocks, clock: Clock) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
