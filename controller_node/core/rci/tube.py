@@ -70,7 +70,8 @@ approximate the *minimal* RPI end (a fixed-complexity set by one LP) rather than
 the closed-form implicit sets of Anevlavis, Liu, Ozay and Tabuada (IEEE TAC 2022) lift with an
 eventually periodic open-loop input and no disturbance feedback, so a persistent W has to be
 absorbed without a stabilising gain. It is an inner approximation: the disturbance response is
-fixed to F and the tail to c_inf; the benchmark (benchmarks/bench_implicit.py) measures what it
+that of one gain F (searched: :mod:`.tube_gain`) or of F with LP corrections over L steps
+(:mod:`.tube_response`), and the tail is c_inf; the benchmark (benchmarks/bench_implicit.py) measures what it
 loses against the exact C where that is computable.
 
 The iteration sees W_x enlarged by ``W_INFLATION`` (:mod:`.result`) (relative; sets-notes.md pitfall 1),
