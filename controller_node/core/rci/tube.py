@@ -250,7 +250,7 @@ def _construct(cs: ConstraintSet, choice: GainChoice, clock: Clock, horizon: int
     else:
         gain = "the LQR gain"
     note = (f"tube (Chisci-Rossiter-Zappa) with {gain}: N_t = {N}"
-            f"{' (the horizon search reached its time share: the largest N_t built)' if nominal.truncated else ''}"
+            f"{' (the horizon search reached its time share: the largest N_t but one built)' if nominal.truncated else ''}"
             f"{' (still growing at MAX_HORIZON)' if stalled and horizon is None and not nominal.truncated else ''} "
             f"({len(history)} horizons tried, {t_search:.2f} s), "
             f"{len(blocks)} terminal blocks, {C.n_rows} of {A_all.shape[0]} lifted rows kept "

@@ -197,8 +197,9 @@ def choose_horizon(tb: Tube, cs: ConstraintSet, grow, clock: Clock, horizon: int
     The first set tried is checked for boundedness along the axes, the chosen one against REACH.
 
     ``deadline`` (perf_counter): the search's share of the budget. Every N gives a certified RCI set
-    (N only decides how large), so a search that reaches it takes the largest N whose nominal sets
-    it has built so far (reported as "still growing") instead of failing the budget."""
+    (N only decides how large), so a search that reaches it takes the largest N but one whose
+    nominal sets it has built so far (the largest is the one that ran into the deadline, and its
+    certificate would cost the most) instead of failing the budget."""
     n = tb.n
     D = directions(n)
     pairs_ = pairs(n)
@@ -298,9 +299,13 @@ def choose_horizon(tb: Tube, cs: ConstraintSet, grow, clock: Clock, horizon: int
         try:
             N, stalled = search()
         except _SearchTime:
-            N, stalled, timed_out[0] = max(nominal), True, True
+            # the largest N built is the one whose construction ran into the deadline, and its
+            # certificate costs the most; the one before it leaves the rest of the budget its share
+            built = sorted(nominal)
+            N, stalled, timed_out[0] = (built[-2] if len(built) > 1 else built[-1]), True, True
             log.info("implicit RCI: the horizon search reached its share of the budget; N_t = %d, the "
-                     "largest horizon built (the set is certified as any other, only possibly smaller)", N)
+                     "largest horizon but one built (the set is certified as any other, only possibly "
+                     "smaller)", N)
     # the corrections of a disturbance response must fall inside the plan (tube_response: L <= N_t)
     N = max(N, int(min_horizon))
     truncated = timed_out[0]
