@@ -89,8 +89,13 @@ def random_cascade(n_p: int, m: int, unstable: bool, seed: int):
                 du=np.ones(m) * 0.05, Q=np.ones(n_p + m), R=np.ones(m))
 
 
-def _random_job(n_p: int, m: int, unstable: bool, seed: int, q):
+def _random_job(n_p: int, m: int, unstable: bool, seed: int, q, before: bool = False):
     _pin()
+    if before:
+        # the method before issue 19, in this child only: qhull at every dimension (K's reduction
+        # enumerated the vertices of its boxes) and the MPC weights' gain alone
+        from controller_node.core.sets import hull
+        hull.QHULL_MAX_DIM = 10**9
     from actuator_node.core.model import ActuatorModel
     from actuator_node.core.port import LocalActuatorPort
     from controller_node.core.constraints import Limits
@@ -107,7 +112,8 @@ def _random_job(n_p: int, m: int, unstable: bool, seed: int, q):
     t0 = time.perf_counter()
     try:
         neg = negotiate(LocalActuatorPort(act), model, du_bar=r["du"], limits=lim, max_rounds=4,
-                        rci=RCIPlanner("auto", r["Q"], r["R"], RCIBudget(), progress=False))
+                        rci=RCIPlanner("auto", r["Q"], r["R"], RCIBudget(), progress=False,
+                                       policy_search=not before))
 
         class _Case:  # what make_mpc reads from a case
             Q, R, horizon, mpc_solver, prune, prune_max_seconds = r["Q"], r["R"], 10, None, "auto", 1.0
@@ -119,6 +125,10 @@ def _random_job(n_p: int, m: int, unstable: bool, seed: int, q):
     except RCIError as exc:
         outcome = exc.code
     q.put((outcome, time.perf_counter() - t0, (), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0))
+
+
+def _random_job_before(n_p: int, m: int, unstable: bool, seed: int, q):
+    _random_job(n_p, m, unstable, seed, q, before=True)
 
 
 def run_child(target, args) -> tuple[str, float, tuple, float]:
@@ -187,6 +197,18 @@ def main(argv=None) -> int:
                     outcome, t, _, mb = run_child(_random_job, (n_p, m, unstable, 100 * n + 10 * m + seed))
                     print(f"  {n:2d} {m:2d} {'unstable' if unstable else 'stable':8} {outcome[:48]:48} {t:7.2f}s "
                           f"{mb:7.0f} {verdict(t, mb)}", flush=True)
+    print("\nLarge random cascades (issue 19: n_p up to 20, m up to 3), beside the method before issue 19 "
+          f"(qhull reduction of K at every dimension, the MPC weights' gain only; killed after {HARD_LIMIT_S:g} s)")
+    print(f"  {'n_p':>3} {'m':>2} {'plant':8} {'outcome now':34} {'time':>7} {'RSS MB':>6} | "
+          f"{'before issue 19':34} {'time':>7} {'RSS MB':>6}")
+    sizes = ((10, 2), (14, 2), (20, 3)) if args.quick else ((10, 2), (12, 3), (14, 2), (17, 3), (20, 3))
+    for n_p, m in sizes:
+        for unstable in (False, True):
+            seed = 1000 + 10 * n_p + m + (5 if unstable else 0)
+            o1, t1, _, mb1 = run_child(_random_job, (n_p, m, unstable, seed))
+            o0, t0, _, mb0 = run_child(_random_job_before, (n_p, m, unstable, seed))
+            print(f"  {n_p:3d} {m:2d} {'unstable' if unstable else 'stable':8} {o1[:34]:34} {t1:6.2f}s {mb1:6.0f} | "
+                  f"{o0[:34]:34} {t0:6.2f}s {mb0:6.0f}  {verdict(t1, mb1)}", flush=True)
     return 0
 
 

@@ -63,7 +63,10 @@ class RCIPlanner:
     its whole share). A round that starts with no time left raises :class:`BudgetExceeded`.
     """
 
-    def __init__(self, method: RCIMethod | str, Q, R, budget: RCIBudget, progress: bool = True):
+    def __init__(self, method: RCIMethod | str, Q, R, budget: RCIBudget, progress: bool = True,
+                 policy_search: bool = True):
+        #: False: the implicit set with the MPC weights' gain only (the benchmarks' baseline)
+        self.policy_search = policy_search
         self.method = RCIMethod.parse(method)
         self.Q, self.R, self.budget, self.progress = Q, R, budget, progress
         self._t0 = time.perf_counter()
@@ -102,6 +105,6 @@ class RCIPlanner:
         if self.Q is None or self.R is None:
             raise ValueError("the implicit RCI set needs the MPC weights Q and R (its LQR gain)")
         res = implicit_rci(cs, self.Q, self.R, budget=replace(self.budget, max_seconds=max(left, 1e-3)),
-                           progress=self.progress)
+                           progress=self.progress, policy_search=self.policy_search)
         why = self.fell_back or "implicit inner approximation requested"
         return replace(res, note=f"{why}; {res.note}" if res.note else why)

@@ -141,6 +141,7 @@ def implicit_rci(
     progress: bool = True,
     *,
     prune_seconds: float | None = None,
+    policy_search: bool = True,
 ) -> RCIResult:
     """A certified RCI inner approximation of C as a lifted polytope (constraint tightening).
 
@@ -170,9 +171,12 @@ def implicit_rci(
     if prune_seconds is not None and not prune_seconds >= 0:
         raise ValueError(f"prune_seconds must be >= 0 or None, got {prune_seconds!r}")
     try:
-        choice = search_gain(cs, Qm, Rm, clock.t0 + GAIN_SHARE * budget.max_seconds, clock.lp)
+        choice = search_gain(cs, Qm, Rm, clock.t0 + GAIN_SHARE * budget.max_seconds, clock.lp,
+                             search=policy_search)
         if choice.blocking is None and choice.rel_room > 0:
             return _construct(cs, choice, clock, horizon, prune_seconds, progress)
+        if not policy_search:
+            return _no_certificate(cs, clock, choice, progress)
         # no gain has room: the disturbance response by LP (corrections T on the MPC gain's tube)
         resp = best_response(cs, choice.F_mpc, clock.t0 + RESPONSE_SHARE * budget.max_seconds)
         if resp is None or not resp.rel_room > EMPTY_TOL:

@@ -219,7 +219,8 @@ def _bryson(cs: ConstraintSet) -> tuple[np.ndarray, np.ndarray] | None:
     return np.diag(1.0 / half[:n] ** 2), np.diag(1.0 / half[n:n + m] ** 2)
 
 
-def search_gain(cs: ConstraintSet, Q: np.ndarray, R: np.ndarray, deadline: float, count: LPCount) -> GainChoice:
+def search_gain(cs: ConstraintSet, Q: np.ndarray, R: np.ndarray, deadline: float, count: LPCount,
+                search: bool = True) -> GainChoice:
     """The tube's gain (module docstring): the MPC weights' LQR gain if its tube has room, else the
     member of the detuned family with the largest relative room (or, when none has room, the
     best one with its :class:`Blocking`). Stops scoring at ``deadline`` (perf_counter) with the
@@ -233,8 +234,9 @@ def search_gain(cs: ConstraintSet, Q: np.ndarray, R: np.ndarray, deadline: float
                        f"{spec:.6g}); check Q >= 0, R > 0 and stabilisability of (A_m, B_m)")
     sig0 = sigma_inf(cs, F0, deadline=deadline)
     rho0, blk0 = relative_room(cs, sig0, count) if sig0 is not None else (-np.inf, None)
-    if rho0 > EMPTY_TOL:
-        return GainChoice(F0, "the MPC weights' LQR gain", rho0, 1, None, time.perf_counter() - t0, False, F0)
+    if rho0 > EMPTY_TOL or not search:
+        return GainChoice(F0, "the MPC weights' LQR gain", rho0, 1, None if rho0 > EMPTY_TOL else blk0,
+                          time.perf_counter() - t0, False, F0)
     best = (rho0, F0, "the MPC weights' LQR gain", blk0)
     limit = scaling_room(cs, sig0) if sig0 is not None else -np.inf
     families = [("MPC", Q, R)]
