@@ -17,8 +17,18 @@
   killed at 3 x the budget + 2 s, because a single qhull call cannot be interrupted by the
   budget's clock.
 
+* the exact method before and after issue 19, side by side on maglev's contracts and on random
+  cascades where the plain Fourier-Motzkin projection explodes (n = n_p + m = 4 .. 6, lifted
+  6 .. 7 dimensions), within the budget ``"auto"`` gives it (``--exact-budget``, default 3.2 s =
+  40 % of rci_max_seconds = 8 s): "old" is the same code with the new parts switched off
+  (``exact.ADJACENCY_ROWS = None``: every Fourier-Motzkin pair; the certificate's LPs all by
+  HiGHS; no qhull forecast; iterations under 0.5 s not extrapolated), "new" the pruned
+  projection (only facet pairs that meet in a ridge), the DAQP certificate and the qhull and
+  iteration forecasts. Both in forked children killed at 3 x budget + 2 s; "same" compares the
+  two sets (support functions along both row sets, 1e-9) where both finish.
+
 BLAS is pinned to one thread. Wall-clock times on this machine; nothing here is asserted by the
-tests. The whole run takes about a minute (``--quick``: fewer repeats and systems).
+tests. The whole run takes about two minutes (``--quick``: fewer repeats and systems).
 """
 
 from __future__ import annotations
@@ -41,7 +51,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 sys.path.insert(0, str(ROOT / "tests"))   # the tests' random systems
 
 from baseline import certify_rci_old, maximal_rci_lp, maximal_rci_old  # noqa: E402
-from helpers import random_cascade  # noqa: E402  (tests/helpers.py: the systems of tests/test_invariance.py)
+from helpers import random_cascade, random_cs  # noqa: E402  (tests/helpers.py: the systems of the tests)
 from timing import median_time  # noqa: E402
 
 from actuator_node.core.error_sets import error_sets  # noqa: E402
@@ -206,18 +216,145 @@ def bench_random(systems, budget_s: float) -> None:
               flush=True)
 
 
+# --- the exact method before and after issue 19 -----------------------------------------------
+
+#: (label, generator, seed, n_p, m): random cascades of tests/helpers.py, all unstable, on which the
+#: plain projection exceeded 200,000 rows or its time (and a few easy ones for the speed)
+HARD = [("random_cs", 0, 2, 2), ("random_cs", 1, 2, 2), ("random_cs", 4, 2, 2), ("random_cs", 7, 2, 2),
+        ("random_cs", 0, 3, 2), ("random_cs", 2, 3, 2), ("random_cs", 6, 3, 2), ("random_cascade", 1, 2, 2),
+        ("random_cascade", 2, 3, 2), ("random_cs", 0, 4, 1), ("random_cs", 2, 4, 1), ("random_cs", 1, 5, 1)]
+HARD_QUICK = [HARD[2], HARD[4], HARD[6], HARD[9]]
+
+
+class _Captured(Exception):
+    """Stops a negotiation once its first constraint set is known."""
+
+
+def case_contracts(case_file: str, actuator_file: str) -> list:
+    """(label, constraint set) of round 1 of each contract of a shipped case, as the design API
+    builds them (negotiate, step 6), without computing C."""
+    from actuator_node.core.port import LocalActuatorPort
+    from controller_node.core.negotiation import negotiate
+    from controller_node.design.build import model_for
+
+    case = load_case(ROOT / "cases" / case_file)
+    port = LocalActuatorPort(load_actuator(ROOT / "cases" / actuator_file))
+    decl = port.declare()
+    model = model_for(case, decl)
+    out = []
+    for du in case.du_max_list:
+        seen = []
+
+        def grab(cs):
+            seen.append(cs)
+            raise _Captured
+
+        try:
+            negotiate(port, model, du_bar=np.asarray(du, float), limits=case.limits(decl.dc_gain), declaration=decl,
+                      rci=grab, max_rounds=1)
+        except _Captured:
+            pass
+        out.append((f"{case.name} du {np.asarray(du).round(4).tolist()}", seen[0]))
+    return out
+
+
+def _old_exact() -> None:
+    """Switch this (forked) process to the exact method as it was before issue 19."""
+    import controller_node.core.rci.certificate as certificate
+    import controller_node.core.rci.exact as exact
+    import controller_node.core.sets.hull as hull
+
+    exact.ADJACENCY_ROWS = None
+    exact._FORECAST_MIN_S = 0.5
+    certificate._max_min_daqp = lambda beta, Gu: np.full(beta.shape[0], -np.inf)
+    hull._qhull_clock = lambda *args, **kw: None
+
+
+def _exact_one(cs, old: bool, budget_s: float, q) -> None:
+    if old:
+        _old_exact()
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    t = time.perf_counter()
+    try:
+        res = maximal_rci(cs, progress=False, budget=RCIBudget(max_seconds=budget_s))
+        out = ("empty", None) if res.empty else (f"certified, {res.iterations} it", (res.C.A, res.C.b))
+        facets = 0 if res.empty else res.C.n_rows
+    except RCIError as exc:
+        lim = getattr(exc, "limit", "") or type(exc).__name__
+        out, facets = (f"{lim}" + (" (forecast)" if "forecast" in str(exc) else ""), None), -1
+    dt = time.perf_counter() - t
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    q.put((out[0], dt, facets, max(0, rss - rss0) * 1024.0, out[1]))
+
+
+def _run_child(cs, old: bool, budget_s: float):
+    ctx = mp.get_context("fork")
+    q = ctx.Queue()
+    p = ctx.Process(target=_exact_one, args=(cs, old, budget_s, q))
+    t = time.perf_counter()
+    p.start()
+    res = None
+    deadline = t + 3 * budget_s + 2.0
+    while p.is_alive() and time.perf_counter() < deadline:
+        try:
+            res = q.get(timeout=0.1)   # read before join: a large result would block the child
+            break
+        except Exception:  # noqa: BLE001 - queue.Empty
+            continue
+    p.join(max(0.0, deadline - time.perf_counter()))
+    if p.is_alive():
+        p.kill()
+        p.join()
+        return ("killed: one call overran", time.perf_counter() - t, -1, np.nan, None)
+    if res is None and not q.empty():
+        res = q.get()
+    return res if res is not None else (f"child failed (exit {p.exitcode})", time.perf_counter() - t, -1, np.nan, None)
+
+
+def _same(a, b) -> str:
+    if a is None or b is None:
+        return "-"
+    P, Q = Polytope(*a), Polytope(*b)
+    D = np.vstack([P.A, Q.A])
+    return "yes" if np.max(np.abs(P.support(D) - Q.support(D))) <= 1e-9 else "NO"
+
+
+def bench_exact(systems, budget_s: float) -> None:
+    print(f"\nExact method before / after issue 19 (RCIBudget(max_seconds={budget_s:g}); old: every Fourier-Motzkin "
+          "pair, HiGHS certificate; new: ridge pairs only, DAQP certificate, qhull forecast)")
+    print(f"  {'system':<34} {'n+m':>3} | {'old':>9} {'facets':>6}  {'outcome':<22}| {'new':>9} {'facets':>6} "
+          f"{'RSS':>9}  {'outcome':<22} same")
+    rows = [(label, cs) for label, cs in case_contracts("maglev.toml", "maglev_actuator.toml")]
+    for gen, seed, n_p, m in systems:
+        cs = random_cs(seed, n_p, m, True)[0] if gen == "random_cs" else random_cascade(seed, n_p, m, True)
+        rows.append((f"{gen}(seed {seed}, n_p {n_p}, m {m})", cs))
+    for label, cs in rows:
+        o = _run_child(cs, True, budget_s)
+        nw = _run_child(cs, False, budget_s)
+        fo = f"{o[2]:6d}" if o[2] >= 0 else f"{'-':>6}"
+        fn = f"{nw[2]:6d}" if nw[2] >= 0 else f"{'-':>6}"
+        r = mb(nw[3]) if np.isfinite(nw[3]) else f"{'-':>11}"
+        print(f"  {label:<34} {cs.model.n + cs.model.m:3d} | {secs(o[1])} {fo}  {o[0][:22]:<22}| {secs(nw[1])} {fn} "
+              f"{r:>9}  {nw[0][:22]:<22} {_same(o[4], nw[4])}", flush=True)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeat", type=int, default=15, help="repetitions per vehicle timing (default 15)")
     ap.add_argument("--budget", type=float, default=4.0, help="max_seconds per random system (default 4)")
     ap.add_argument("--quick", action="store_true", help="5 repetitions and 6 random systems")
+    ap.add_argument("--exact-budget", type=float, default=3.2,
+                    help="max_seconds of the exact method's before/after comparison (default 3.2)")
+    ap.add_argument("--only-exact", action="store_true", help="only the before/after comparison of the exact method")
     args = ap.parse_args(argv)
     repeat = 5 if args.quick else args.repeat
     t0 = time.perf_counter()
     with threadpool_limits(1):
-        sets = bench_vehicle(repeat)
-        bench_certificate(sets)
-        bench_random(QUICK if args.quick else SYSTEMS, args.budget)
+        if not args.only_exact:
+            sets = bench_vehicle(repeat)
+            bench_certificate(sets)
+            bench_random(QUICK if args.quick else SYSTEMS, args.budget)
+        bench_exact(HARD_QUICK if args.quick else HARD, args.exact_budget)
     print(f"\n(total {time.perf_counter() - t0:.0f} s)")
     return 0
 

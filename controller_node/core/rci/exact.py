@@ -11,6 +11,17 @@ qhull from a strictly interior point z of L_i. That point is carried through the
 re-centred by one Chebyshev LP only when its slack falls below ``RECENTRE`` times the radius it
 had; qhull's vertices stay with each C_i, so the convergence test and the certificate need no LP.
 
+Where Fourier-Motzkin would build more than ``ADJACENCY_ROWS`` rows (issue 19: 459 x 459 pairs,
+of which a few hundred matter), a step combines only pairs of facets that meet in a ridge, the
+only ones whose combination can be a facet of the projection. For the first input eliminated,
+L_i's successor rows are the facets of S_i = C_i ~ B_w o W_x pulled back by the surjective map
+(x, Delta u) -> A x + B Delta u, so they are adjacent in L_i only if they are in S_i: one qhull
+call in R^n gives S_i's vertices (:func:`.steps.successor_pairs`). For later inputs the vertices
+of the intermediate projection are known from its reduction. Each pruned step is checked (every
+vertex of its result has a witness in the set projected, an exact scalar max-min) and redone with
+every pair if the check fails; below the thresholds the plain elimination runs, so small problems
+(the vehicle case) give the same rows, bit for bit, as before.
+
 Floating point never reaches the exact fixed point (sets-notes.md, pitfall 1). The iteration runs
 with W_x enlarged by ``W_INFLATION`` (relative, :mod:`.result`) and stops when C_i lies within
 ``CONV_TOL`` of C_{i+1} (support functions along the rows of C_{i+1}); the returned set is then
@@ -29,7 +40,10 @@ bound) along that state: :class:`Unbounded` names the directions. Safety never d
 box: the certificate checks invariance of the returned set itself.
 
 Work is bounded by :class:`RCIBudget` (facets of any iterate, rows of an elimination before
-reduction, wall time, size of a work array): exceeding it raises :class:`BudgetExceeded`.
+reduction, wall time, size of a work array): exceeding it raises :class:`BudgetExceeded`. A
+single qhull call cannot be interrupted, so the time limit is kept by forecasts: an iteration is
+refused when the last one times its growth would not fit (:func:`_check_forecast`), a qhull call
+when the rate seen in this computation times its rows would not (``hull.QHULL_EXPONENT``).
 """
 
 from __future__ import annotations
@@ -41,18 +55,25 @@ import numpy as np
 
 from ..constraints import ConstraintSet
 from ..sets.base import EMPTY_TOL, LimitExceeded, PolytopeError
+from ..sets.hull import fm_rows
 from ..sets.polytope import Box, Polytope, eliminate
 from .certificate import certify_rci
 from .result import (
     CERT_TOL, CONV_TOL, W_INFLATION, BudgetExceeded, NotCertified, NotConverged, RCIBudget, RCIMethod, RCIResult,
     Unbounded,
 )
-from .steps import max_min_scalar, step_set
+from .steps import max_min_scalar, step_set_tagged, successor_pairs
 
 __all__ = ["maximal_rci", "MAX_ITER", "ARTIFICIAL_BOX"]
 
 log = logging.getLogger(__name__)
 
+#: Fourier-Motzkin steps that would build more rows than this combine only the pairs of facets
+#: that meet in a ridge (:func:`..sets.polytope.eliminate`); below it, plain Fourier-Motzkin is
+#: cheaper. The first step (L_i's last input; adjacency from the vertices of C_i ~ B_w o W_x) and
+#: the later ones (m >= 2; adjacency from the vertices of the intermediate projection) have their
+#: own thresholds; None: never (the exact method as it was, for comparison)
+ADJACENCY_ROWS: tuple[int, int] | None = (20_000, 10_000)
 #: Default iteration limit.
 MAX_ITER = 500
 #: Re-centre the carried interior point (one Chebyshev LP) when its slack in L_i falls below this
@@ -151,7 +172,7 @@ def _fixed_point(cs: ConstraintSet, max_iter: int, conv_tol: float, progress: bo
         limits.check_time(f"RCI iteration {it} ({C.n_rows} facets)")
         _check_forecast(durations, it, budget, t0)
         t_it = time.perf_counter()
-        L = step_set(cs, C, W_it)  # C_i's rows carry the artificial box where it still matters
+        L, tags = step_set_tagged(cs, C, W_it)  # C_i's rows carry the artificial box where it still matters
         if r_ref <= EMPTY_TOL or L.margin(z)[0] < RECENTRE * r_ref:
             z_new = _recentre_cheaply(L, z, C, n)
             if z_new is not None and r_ref > EMPTY_TOL and L.margin(z_new)[0] >= RECENTRE * r_ref:
@@ -164,7 +185,11 @@ def _fixed_point(cs: ConstraintSet, max_iter: int, conv_tol: float, progress: bo
             V = _vertices_or_none(C)
             outer = {} if V is None or du_box is None else dict(
                 outer_box=(np.r_[V.min(axis=0), du_box[0]], np.r_[V.max(axis=0), du_box[1]]), outer_vertices=V)
-            Cn = eliminate(L, n, interior_hint=z, limits=limits, **outer)
+            first = None
+            if ADJACENCY_ROWS is not None and fm_rows(L.A, L.dim - 1) > ADJACENCY_ROWS[0]:
+                first = successor_pairs(cs, C, W_it, L, tags, z, limits)
+            Cn = eliminate(L, n, interior_hint=z, limits=limits, first_pairs=first,
+                           adjacency_rows=None if ADJACENCY_ROWS is None else ADJACENCY_ROWS[1], **outer)
         else:  # L_i has no interior (or is empty): decide on the projection, as a set in R^n
             Cn = eliminate(L, n, limits=limits) if r_ref > -np.inf else Polytope.empty(n)
         durations.append(time.perf_counter() - t_it)
@@ -252,8 +277,10 @@ def _vertices_or_none(C: Polytope) -> np.ndarray | None:
         return None
 
 
-#: iterations shorter than this are not extrapolated (timer noise).
-_FORECAST_MIN_S = 0.5
+#: iterations shorter than this are not extrapolated, nor used as the base of a growth ratio
+#: (timer and scheduler noise). Small on purpose: an iteration of 0.18 s was followed by one of
+#: 2.75 s (15 times; a random two-input cascade), so a 0.5 s floor let single iterations overrun.
+_FORECAST_MIN_S = 0.01
 
 
 def _check_forecast(durations: list[float], it: int, budget: RCIBudget, t0: float) -> None:
@@ -262,7 +289,7 @@ def _check_forecast(durations: list[float], it: int, budget: RCIBudget, t0: floa
     the next step is forecast as the last one times the last growth ratio (at least 1)."""
     if len(durations) < 2 or durations[-1] < _FORECAST_MIN_S or budget.max_seconds is None:
         return
-    growth = max(1.0, durations[-1] / max(durations[-2], 1e-9))
+    growth = max(1.0, durations[-1] / max(durations[-2], _FORECAST_MIN_S))
     forecast = durations[-1] * growth
     left = budget.max_seconds - (time.perf_counter() - t0)
     if forecast > left:

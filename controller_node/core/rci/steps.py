@@ -13,10 +13,13 @@ from __future__ import annotations
 import numpy as np
 
 from ..constraints import ConstraintSet
-from ..sets.base import ABS_TOL, NO_LIMITS, WorkLimits
+from ..sets import hull
+from ..sets.base import ABS_TOL, HINT_MIN_SLACK, NO_LIMITS, WorkLimits
+from ..sets.hull import max_min_scalar  # noqa: F401  (the kernel lives with the other set kernels)
 from ..sets.polytope import Box, Polytope, eliminate
 
-__all__ = ["lift", "step_set", "project_inputs", "admissible_inputs", "input_interval", "max_min_scalar"]
+__all__ = ["lift", "step_set", "step_set_tagged", "successor_pairs", "project_inputs", "admissible_inputs",
+           "input_interval", "max_min_scalar"]
 
 
 def lift(cs: ConstraintSet, S: Polytope, W_x: Box) -> tuple[np.ndarray, np.ndarray]:
@@ -30,9 +33,52 @@ def lift(cs: ConstraintSet, S: Polytope, W_x: Box) -> tuple[np.ndarray, np.ndarr
 
 def step_set(cs: ConstraintSet, C: Polytope, W_x: Box) -> Polytope:
     """L_i = {(x, Delta u) in K : x in C, A x + B Delta u in C ~ B_w o W_x}: proj_x L_i = C n Pre(C)."""
+    return step_set_tagged(cs, C, W_x)[0]
+
+
+def step_set_tagged(cs: ConstraintSet, C: Polytope, W_x: Box) -> tuple[Polytope, np.ndarray]:
+    """:func:`step_set` and, for each of its rows, the row p of C whose successor row
+    F_p (A x + B Delta u) <= f_p - h_p it is, or -1 (a row of K or of C itself, or a successor row
+    merged with one of those)."""
     A_l, b_l = lift(cs, C, W_x)
     A_c = np.hstack([C.A, np.zeros((C.n_rows, cs.model.m))])
-    return Polytope.from_halfspaces(np.vstack([A_l, A_c]), np.concatenate([b_l, C.b]))
+    nK = cs.K.n_rows
+    L, src = Polytope.from_halfspaces_tracked(np.vstack([A_l, A_c]), np.concatenate([b_l, C.b]))
+    tag_in = np.full(src.size, -1)
+    tag_in[nK:nK + C.n_rows] = np.arange(C.n_rows)
+    kept = src >= 0
+    lo, hi = np.full(L.n_rows, C.n_rows), np.full(L.n_rows, -1)
+    np.minimum.at(lo, src[kept], tag_in[kept])
+    np.maximum.at(hi, src[kept], tag_in[kept])
+    return L, np.where(lo == hi, hi, -1)   # a row keeps a tag only if every row merged into it has it
+
+
+def successor_pairs(cs: ConstraintSet, C: Polytope, W_x: Box, L: Polytope, tags: np.ndarray,
+                    z: np.ndarray, limits: WorkLimits = NO_LIMITS) -> tuple[np.ndarray, np.ndarray] | None:
+    """The row pairs of L = :func:`step_set_tagged` worth combining when Fourier-Motzkin eliminates
+    its last input coordinate (:func:`..sets.hull.adjacent_pairs`), without L's vertices.
+
+    The successor rows of L are the facets of S = C ~ B_w o W_x pulled back by the surjective map
+    (x, Delta u) -> A x + B Delta u, so two of them meet in a ridge of L only if their facets of S
+    meet in a ridge of S, which has at least n - 1 vertices of S: S's vertices (one qhull call in
+    R^n, from the successor of L's interior point z) give the incidence. Rows of K and of C pair
+    with every row. None where S's vertices cannot be had or the map is not onto (then every pair
+    is combined)."""
+    mdl = cs.model
+    n = mdl.n
+    if np.linalg.matrix_rank(np.hstack([mdl.A, mdl.B])) < n:
+        return None
+    F, f = C.A, C.b - W_x.linear_image_support(C.A, mdl.B_w)
+    s0 = mdl.A @ z[:n] + mdl.B @ z[n:]
+    slack = float(np.min(f - F @ s0))
+    if not slack > HINT_MIN_SLACK:
+        return None
+    red = hull.qhull_reduce(F, f, (s0, slack), limits)
+    if red is None or not red.bounded or red.V.shape[0] == 0:
+        return None
+    T_S = hull.incidence(F, f, red.V, limits)
+    # the rows of free ones (tag -1) are never read
+    return hull.adjacent_pairs(L.A, L.dim - 1, T_S[np.maximum(tags, 0)], n - 1, free=tags < 0, limits=limits)
 
 
 def project_inputs(A: np.ndarray, b: np.ndarray, n: int, hint: np.ndarray | None,
@@ -65,57 +111,3 @@ def input_interval(L: Polytope, x: np.ndarray, n: int) -> tuple[float, float]:
     if np.any(~(up | dn) & (r < -ABS_TOL)):
         return 1.0, -1.0
     return float(lo), float(hi)
-
-
-def max_min_scalar(beta: np.ndarray, alpha: np.ndarray, max_steps: int = 200
-                    ) -> tuple[np.ndarray, np.ndarray]:
-    """t_v = max_d min_r (beta_vr - alpha_r d) for each row v of beta (scalar d), and the witness d_v.
-
-    The function is concave: lines with alpha > 0 decrease, alpha < 0 increase, alpha = 0 are
-    constant. A bracket [lo, hi] has an increasing active line at lo and a decreasing one at hi;
-    their intersection gives an upper bound (that pair's height) and a new point whose value is a
-    lower bound; the active line there moves one end. Stops when the bounds meet (to 1e-13,
-    relative); a bisection step every fourth step bounds the number of steps."""
-    pos, neg = alpha > 1e-14, alpha < -1e-14
-    zer = ~(pos | neg)
-    const = beta[:, zer].min(axis=1) if np.any(zer) else np.full(beta.shape[0], np.inf)
-    if not (np.any(pos) and np.any(neg)):
-        return const, np.zeros(beta.shape[0])  # unreachable with a Delta U box in K
-    Bp, ap, Bn, an = beta[:, pos], alpha[pos], beta[:, neg], alpha[neg]
-    rows = np.arange(beta.shape[0])
-
-    def value(d, idx):
-        vp = Bp[idx] - ap[None, :] * d[:, None]
-        vn = Bn[idx] - an[None, :] * d[:, None]
-        ip, iN = vp.argmin(axis=1), vn.argmin(axis=1)
-        jj = np.arange(idx.size)
-        return vp[jj, ip], ip, vn[jj, iN], iN
-
-    # zero crossings bracket the maximiser: at lo every increasing line is <= 0 <= every decreasing one
-    cross_p, cross_n = Bp / ap, Bn / an
-    lo = np.minimum(cross_p.min(axis=1), cross_n.min(axis=1))
-    hi = np.maximum(cross_p.max(axis=1), cross_n.max(axis=1))
-    vp, _, vn, n_lo = value(lo, rows)
-    best, arg = np.minimum(vp, vn), lo.copy()
-    vp, p_hi, vn, _ = value(hi, rows)
-    better = np.minimum(vp, vn) > best
-    best[better], arg[better] = np.minimum(vp, vn)[better], hi[better]
-    upper = np.full(beta.shape[0], np.inf)
-    act = rows
-    for k in range(max_steps):
-        p, q = p_hi[act], n_lo[act]
-        bp, app, bn, anq = Bp[act, p], ap[p], Bn[act, q], an[q]
-        upper[act] = np.minimum(upper[act], (bp * -anq + bn * app) / (app - anq))  # the pair's height
-        d = (bp - bn) / (app - anq) if k % 4 != 3 else 0.5 * (lo[act] + hi[act])
-        d = np.clip(d, lo[act], hi[act])
-        vp, ip, vn, iN = value(d, act)
-        val = np.minimum(vp, vn)
-        better = val > best[act]
-        best[act[better]], arg[act[better]] = val[better], d[better]
-        up = vn < vp                                       # an increasing line is active: go right
-        lo[act[up]], n_lo[act[up]] = d[up], iN[up]
-        hi[act[~up]], p_hi[act[~up]] = d[~up], ip[~up]
-        act = act[upper[act] - best[act] > 1e-13 * np.maximum(1.0, np.abs(upper[act]))]
-        if act.size == 0:
-            break
-    return np.minimum(best, const), arg

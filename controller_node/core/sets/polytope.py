@@ -20,6 +20,7 @@ its support function, ``is_empty`` and ``vertices`` need no further LP or qhull 
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -28,7 +29,13 @@ import numpy as np
 from . import hull
 from .base import ABS_TOL, EMPTY_TOL, HINT_MIN_SLACK, NO_LIMITS, ZERO_TOL, PolytopeError, WorkLimits
 
-__all__ = ["Polytope", "Box", "eliminate"]
+__all__ = ["Polytope", "Box", "eliminate", "VERTEX_MATCH_TOL"]
+
+log = logging.getLogger(__name__)
+
+#: a vertex of a projection this close (relative to the size of the set) to a projected vertex is
+#: that vertex's image (the check of a pruned elimination step, :func:`_is_projection`)
+VERTEX_MATCH_TOL = 1e-10
 
 
 @dataclass(frozen=True, eq=False)
@@ -87,6 +94,17 @@ class Polytope:
     @classmethod
     def from_halfspaces(cls, A, b) -> "Polytope":
         """Normalise rows, drop constant and duplicate rows (see the tolerance policy)."""
+        return cls._normalised(A, b)[0]
+
+    @classmethod
+    def from_halfspaces_tracked(cls, A, b) -> tuple["Polytope", np.ndarray]:
+        """:meth:`from_halfspaces` and, for every given row, the index of the row it became (rows
+        merged as duplicates share one; -1 for a dropped constant row, and for every row when the
+        set is empty)."""
+        return cls._normalised(A, b)
+
+    @classmethod
+    def _normalised(cls, A, b) -> tuple["Polytope", np.ndarray]:
         A = np.atleast_2d(np.asarray(A, dtype=float))
         b = np.asarray(b, dtype=float).ravel()
         if A.ndim != 2 or A.shape[0] != b.shape[0]:
@@ -95,15 +113,16 @@ class Polytope:
             raise PolytopeError("A and b must be finite")
         norms = np.linalg.norm(A, axis=1)
         const = norms < ZERO_TOL
+        src = np.full(A.shape[0], -1)
         if np.any(b[const] < -ABS_TOL):
-            return cls.empty(A.shape[1])
+            return cls.empty(A.shape[1]), src
         A, b, norms = A[~const], b[~const], norms[~const]
         A = A / norms[:, None]
         b = b / norms
-        A, b = hull.dedupe(A, b)
+        A, b, src[~const] = hull.dedupe(A, b, where=True)
         A.setflags(write=False)
         b.setflags(write=False)
-        return cls(A, b)
+        return cls(A, b), src
 
     @classmethod
     def from_box(cls, lo, hi) -> "Polytope":
@@ -347,7 +366,9 @@ class Polytope:
 def eliminate(P: Polytope, k: int, *, interior_hint: np.ndarray | None = None,
               outer_box: tuple[np.ndarray, np.ndarray] | None = None,
               outer_vertices: np.ndarray | None = None,
-              limits: WorkLimits = NO_LIMITS) -> Polytope:
+              limits: WorkLimits = NO_LIMITS,
+              first_pairs: tuple[np.ndarray, np.ndarray] | None = None,
+              adjacency_rows: int | None = None) -> Polytope:
     """Projection of P onto its first k coordinates: Fourier-Motzkin on the last coordinate, one at
     a time, each followed by a cheap pre-filter and the geometric reduction.
 
@@ -357,22 +378,80 @@ def eliminate(P: Polytope, k: int, *, interior_hint: np.ndarray | None = None,
     hull, times the box of the other coordinates, contains P): rows whose halfspace contains that
     outer set by more than ABS_TOL cannot be facets of the projection and are dropped before qhull.
     The caller guarantees the containment (e.g. C_i x Delta U for the lifted set of C_{i+1}).
+
+    Pruned steps. Only pairs of facets that meet in a ridge can give a facet of the projection
+    (:func:`hull.adjacent_pairs`); a pruned step combines only those:
+    ``first_pairs`` (row indices into P, from the caller, who knows P's structure) for the first
+    step; ``adjacency_rows``: a later step that would build more rows than this combines only the
+    pairs adjacent at the vertices of the set it projects (known from that set's reduction). A
+    pruned step's result is checked (:func:`_is_projection`) and the step redone with every pair
+    where the check fails. None (the default): every pair, plain Fourier-Motzkin.
     """
     hint = None if interior_hint is None else np.asarray(interior_hint, float)
     Q = P
+    pairs = first_pairs
     while Q.dim > k:
         limits.check_time(f"projection R^{Q.dim} -> R^{Q.dim - 1}")
-        A, b = hull.fourier_motzkin(Q.A, Q.b, Q.dim - 1, limits)
-        d = Q.dim - 1
-        if outer_box is not None and A.shape[0] > 2 * d:
-            A, b = hull.prefilter(A, b, k, outer_box[0][:d], outer_box[1][:d], outer_vertices, limits)
-        Q = Polytope.from_halfspaces(A, b)
-        if Q.dim > 0 and Q.n_rows:
-            limits.check_time(f"redundancy removal of {Q.n_rows} rows in R^{d}")
-            Q = Q.reduce(interior_hint=None if hint is None else hint[:d], limits=limits)
-            if Q.is_empty():
-                return Polytope.empty(k)
+        j = Q.dim - 1
+        V = _known_vertices(Q)
+        if pairs is None and adjacency_rows is not None and V is not None \
+                and hull.fm_rows(Q.A, j) > adjacency_rows:
+            pairs = hull.adjacent_pairs(Q.A, j, hull.incidence(Q.A, Q.b, V, limits), Q.dim - 1, limits=limits)
+        Qn = _fm_step(Q, k, pairs, hint, outer_box, outer_vertices, limits)
+        if pairs is not None and not Qn.is_empty() and not _is_projection(Qn, Q, V, limits):
+            log.info("pruned Fourier-Motzkin step R^%d -> R^%d failed its check; redone with every pair",
+                     Q.dim, Q.dim - 1)
+            Qn = _fm_step(Q, k, None, hint, outer_box, outer_vertices, limits)
+        if Qn.is_empty():
+            return Polytope.empty(k)
+        Q, pairs = Qn, None
     return Q
+
+
+def _fm_step(Q: Polytope, k: int, pairs, hint, outer_box, outer_vertices, limits: WorkLimits) -> Polytope:
+    """One step of :func:`eliminate`: Fourier-Motzkin on Q's last coordinate (every pair, or only
+    ``pairs``), the pre-filter and the reduction. The result may be empty."""
+    A, b = hull.fourier_motzkin(Q.A, Q.b, Q.dim - 1, limits, pairs=pairs)
+    d = Q.dim - 1
+    if outer_box is not None and A.shape[0] > 2 * d:
+        A, b = hull.prefilter(A, b, k, outer_box[0][:d], outer_box[1][:d], outer_vertices, limits)
+    Qn = Polytope.from_halfspaces(A, b)
+    if Qn.dim > 0 and Qn.n_rows:
+        limits.check_time(f"redundancy removal of {Qn.n_rows} rows in R^{d}")
+        Qn = Qn.reduce(interior_hint=None if hint is None else hint[:d], limits=limits)
+    return Qn
+
+
+def _known_vertices(P: Polytope) -> np.ndarray | None:
+    """P's vertices where the reduction that made P computed them (no qhull call here), else None."""
+    hs = P.__dict__.get("_hs")
+    return hs[1] if hs is not None and hs[2] and hs[1].shape[0] else None
+
+
+def _is_projection(R: Polytope, Q: Polytope, V: np.ndarray | None, limits: WorkLimits) -> bool:
+    """Whether R (rows that are nonnegative combinations of Q's, so R contains the projection of Q
+    along Q's last coordinate) also lies inside that projection: for every vertex w of R some s
+    puts (w, s) in Q up to ABS_TOL. A vertex that is the image of one of Q's vertices ``V`` (within
+    ``VERTEX_MATCH_TOL``, relative) has one; for the others s is the exact maximiser of the
+    smallest slack (one scalar: :func:`hull.max_min_scalar`). False where R's vertices are unknown."""
+    W = _known_vertices(R)
+    if W is None:
+        return False
+    d = R.dim
+    if V is not None:
+        from scipy.spatial import cKDTree
+
+        scale = max(1.0, float(np.max(np.abs(V[:, :d]))))
+        dist, _ = cKDTree(V[:, :d]).query(W)
+        W = W[dist > VERTEX_MATCH_TOL * scale]
+    step = limits.chunk(8 * 4 * Q.n_rows)
+    for s0 in range(0, W.shape[0], step):
+        limits.check_time(f"checking a pruned projection at {W.shape[0]} vertices")
+        beta = Q.b[None, :] - W[s0:s0 + step] @ Q.A[:, :d].T
+        t, _ = hull.max_min_scalar(beta, Q.A[:, d], target=-ABS_TOL / 2)
+        if np.min(t) < -ABS_TOL:
+            return False
+    return True
 
 
 # helpers ------------------------------------------------------------------------------------
