@@ -9,11 +9,12 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.optimize import linprog, nnls
 
 from ..constraints import ConstraintSet
 from ..sets.base import PolytopeError, UnboundedError
 from ..sets.lifted import LiftedSet
-from ..sets.lp import box_one_lp, box_pairs, solve_lp
+from ..sets.lp import WarmLP, box_one_lp, box_pairs, solve_lp
 from .result import CERT_TOL, RCIBudget
 from .tube_sets import Clock
 
@@ -23,6 +24,18 @@ __all__ = ["Certificate", "certify_implicit", "CERT_WINDOW", "MATCH_TOL"]
 CERT_WINDOW = 10
 #: a required row matched to a row of the set that is short by at most this needs no LP
 MATCH_TOL = 1e-3 * CERT_TOL
+#: at most this many rows still short after the LPs get HiGHS's multipliers before any box LP
+SHARP_ROWS = 50
+#: non-negative least squares on a degenerate support of at most this many rows
+NNLS_MAX = 400
+
+
+def _highs_multipliers(PA: np.ndarray, b: np.ndarray, d: np.ndarray) -> np.ndarray | None:
+    """The multipliers mu >= 0 of max d'y over {PA y <= b} from HiGHS (None if it has no optimum)."""
+    res = linprog(-d, A_ub=PA, b_ub=b, bounds=[(None, None)] * PA.shape[1], method="highs")
+    if res.status != 0:
+        return None
+    return np.maximum(-np.asarray(res.ineqlin.marginals, float), 0.0)
 
 
 @dataclass(frozen=True)
@@ -39,14 +52,17 @@ class Certificate:
 
 
 def _box_lps(PA: np.ndarray, b: np.ndarray, clock: Clock) -> np.ndarray:
-    """ymax >= |y| on P from 2 dim(y) LPs (the bounding box, doubled)."""
+    """ymax >= |y| on P from 2 dim(y) LPs (the bounding box, doubled), on one warm DAQP workspace
+    (each solve starts from the previous working set: issue 19's 10-state column, 264 LPs over 800
+    rows, 5.2 s cold); any value but an optimum is re-solved cold (WarmLP)."""
     d = PA.shape[1]
     hi, lo = np.empty(d), np.empty(d)
+    warm = WarmLP(PA, b)
     for k in range(d):
         e = np.zeros(d)
         e[k] = 1.0
         for sgn, out in ((1.0, hi), (-1.0, lo)):
-            st, v, _, _ = solve_lp(PA, b, sgn * e)
+            st, v, _ = warm.max(sgn * e)
             if st == 2:
                 raise PolytopeError("support of an empty set")
             if st == 3:
@@ -192,6 +208,12 @@ def certify_implicit(cs: ConstraintSet, C: LiftedSet, budget: RCIBudget | None =
                 mu2 = np.zeros(PA.shape[0])
                 mu2[act] = np.maximum(sol, 0.0)
                 out.append(mu2)
+            elif act.size <= NNLS_MAX:
+                # degenerate support: the non-negative least-squares multipliers on it
+                sol, _ = nnls(PA[act].T, d, maxiter=50 * act.size)
+                mu2 = np.zeros(PA.shape[0])
+                mu2[act] = sol
+                out.append(mu2)
         return out
 
     def best(i: int, cand: list[np.ndarray]) -> float:
@@ -219,11 +241,57 @@ def certify_implicit(cs: ConstraintSet, C: LiftedSet, budget: RCIBudget | None =
             clock.check_time("certificate")
         mus[int(i)] = cand
     bound = bounds(ymax)
-    if not exact_box and np.min(beta - bound) < -CERT_TOL:
-        # the one-LP box may be loose: the bounding box by LPs before any verdict
-        ymax = _box_lps(PA, b, clock)
-        lps += 2 * (n + nz)
+    short = np.flatnonzero(beta - bound < -CERT_TOL)
+    if short.size and short.size <= SHARP_ROWS:
+        # few rows short: sharper multipliers first (HiGHS's duals, and non-negative least squares
+        # on their support), which costs one LP per row instead of a box LP per coordinate
+        for i in short:
+            mu = _highs_multipliers(PA, b, D[i])
+            lps += 1
+            if mu is not None:
+                mus.setdefault(int(i), []).extend(candidates(mu, D[i], np.arange(PA.shape[0])))
+            clock.check_time("certificate")
         bound = bounds(ymax)
+    if not exact_box and np.min(beta - bound) < -CERT_TOL:
+        # the box without LPs may be loose: the bounding box by LPs before any verdict, but only
+        # along the coordinates that weigh in the short rows' bounds, the heaviest first
+        # (|d - A'mu|_k ymax_k); each LP bound replaces a looser valid one, so the bound stays valid
+        # (issue 19: a 10-state column, 264 box LPs of 50 ms each for the whole box)
+        done = np.zeros(PA.shape[1], bool)
+        warm = WarmLP(PA, b)
+        while True:
+            short = np.flatnonzero(beta - bound < -CERT_TOL)
+            if not short.size or done.all():
+                break
+            weight = np.zeros(PA.shape[1])
+            for i in short:
+                j = match_j[i]
+                res = [np.abs(D[i] - PA.T @ mu) for mu in mus.get(int(i), [])]
+                if j >= 0:
+                    res.append(np.abs(D[i] - scale[i] * PA[j]))
+                if res:
+                    weight = np.maximum(weight, np.min(res, axis=0) * ymax)
+            weight[done] = -1.0
+            order = np.argsort(-weight)
+            batch = order[: max(1, min(16, int(np.count_nonzero(weight > 0))))]
+            if weight[batch[0]] <= 0:
+                batch = np.flatnonzero(~done)
+            for k in batch:
+                e = np.zeros(PA.shape[1])
+                e[k] = 1.0
+                vals = []
+                for sgn in (1.0, -1.0):
+                    st, v, _ = warm.max(sgn * e)
+                    lps += 1
+                    if st == 2:
+                        raise PolytopeError("support of an empty set")
+                    if st == 3:
+                        raise UnboundedError("the lifted set is unbounded in a direction that must be bounded")
+                    vals.append(abs(v))
+                    clock.check_time("certificate (bounding box)")
+                ymax[k] = min(ymax[k], 2.0 * max(vals) + 1e-9)
+                done[k] = True
+            bound = bounds(ymax)
     slack = beta - bound
     w = int(np.argmin(slack))
     return Certificate(float(slack[w]), labels[w], lps, n_matched, D.shape[0], time.perf_counter() - t0)
