@@ -12,6 +12,10 @@ Sections (each is also a script of its own in benchmarks/):
 * ``mpc``         one MPC step (target <= 15 us median), DAQP vs PIQP, pruned vs unpruned; pruning budget
 * ``pipeline``    negotiation + C + MPC setup per contract, every shipped case and random cascades
                   (target <= 10 s and 2 GB each)
+* ``witness``     random cascades n_p = 3..20, m = 1..3, stable and unstable: the negotiation's outcome
+                  beside an independent existence check (a disturbance-feedback tube LP,
+                  benchmarks/witness.py): certified, proven empty, and "no contract although the
+                  witness shows one" (target 0), with times and memory
 * ``zenoh``, ``load``  round trips over Zenoh vs a raw get(), concurrent sessions
 * ``latency``     the lockstep loop's state-to-command latency beside a raw pub/sub ping-pong between
                   two processes (the floor, same run; target median <= 2x), and a short real-time
@@ -36,7 +40,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-SECTIONS = ("error_sets", "rci", "implicit", "mpc", "pipeline", "zenoh", "latency", "load", "sessions",
+SECTIONS = ("error_sets", "rci", "implicit", "mpc", "pipeline", "witness", "zenoh", "latency", "load", "sessions",
             "disclosure")
 
 
@@ -75,6 +79,7 @@ def main(argv=None) -> int:
         ("implicit", "bench_implicit", ["--samples", "150", "--skip-large"] if q else []),
         ("mpc", "bench_mpc", ["--steps", "500", "--skip-large"] if q else []),
         ("pipeline", "bench_pipeline", ["--quick"] if q else []),
+        ("witness", "bench_witness", ["--quick"] if q else []),
         ("zenoh", "bench_zenoh", None),
         ("latency", "bench_latency", ["--rounds", "5"] if q else []),
         ("load", "bench_load", []),
