@@ -19,6 +19,7 @@ from controller_node.core.rci.tube_certificate import certify_implicit
 from controller_node.core.rci.tube_gain import describe_row, relative_room, search_gain, sigma_inf
 from controller_node.core.sets.lifted import LiftedSet
 from controller_node.core.sets.lp import LPCount
+from controller_node.core.sets import hull
 from controller_node.core.sets.polytope import Polytope
 from helpers import random_cs
 
@@ -122,8 +123,8 @@ def test_negotiation_shrinks_when_it_helps():
 
 
 def test_reduction_above_qhull_dimension_is_exact_and_fast():
-    """Above QHULL_MAX_DIM the reduction is one LP per row (qhull's vertex enumeration of a box in
-    R^18 took 45 s): a box in R^18 with planted redundant rows comes back as the box."""
+    """Above QHULL_MAX_DIM the reduction is one LP per row (qhull's vertex enumeration of K in
+    R^18 took 45 s and 1.1 GB): a box in R^18 with planted redundant rows comes back as the box."""
     d = 18
     rng = np.random.default_rng(0)
     I = np.eye(d)
@@ -132,8 +133,8 @@ def test_reduction_above_qhull_dimension_is_exact_and_fast():
     bR = np.abs(R_).sum(axis=1) * 1.5
     A = np.vstack([I, -I, R_])
     b = np.r_[np.ones(2 * d), bR]
-    t = time.perf_counter()
+    # qhull (which enumerates vertices: 2^18 of them here) is not run at all above QHULL_MAX_DIM
+    assert hull.qhull_reduce(A, b, (np.zeros(d), 1.0)) is None
     P = Polytope.from_halfspaces(A, b).reduce()
-    assert time.perf_counter() - t < 20           # generous: a guard against the exponential path
     assert P.n_rows == 2 * d
     assert np.allclose(np.sort(np.abs(P.A).max(axis=1)), 1.0)
