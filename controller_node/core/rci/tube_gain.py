@@ -111,12 +111,16 @@ def describe_row(cs: ConstraintSet, r: int) -> str:
     tol = 1e-9 * max(1.0, float(np.max(np.abs(a))))
     nz_x, nz_v, nz_du = (np.flatnonzero(np.abs(a[sl]) > tol) for sl in (slice(0, n_p), slice(n_p, n), slice(n, n + m)))
     sign = "<=" if np.sum(a) >= 0 else ">="
+    inputs = mdl.sampled.plant.input_names
+
+    def inp(j: int) -> str:
+        return inputs[j] if j < len(inputs) else f"u[{j}]"
     if not nz_x.size and not nz_v.size and nz_du.size == 1:
-        return f"Delta u of {mdl.coordinate_name(n_p + int(nz_du[0]))} {sign} bound"
+        return f"Delta u of {inp(int(nz_du[0]))} {sign} bound"
     if not nz_x.size and nz_v.size == 1 and not nz_du.size:
-        return f"input {mdl.coordinate_name(n_p + int(nz_v[0]))} {sign} bound"
+        return f"input {inp(int(nz_v[0]))} {sign} bound (previous command)"
     if not nz_x.size and nz_v.size == 1 and nz_du.size == 1 and nz_v[0] == nz_du[0]:
-        return f"command {mdl.coordinate_name(n_p + int(nz_v[0]))} + Delta u {sign} bound"
+        return f"command {inp(int(nz_v[0]))} (previous + Delta u) {sign} bound"
     lim = cs.limits
     if lim is not None and not nz_du.size and lim.H_y.shape[0]:
         plant = mdl.sampled.plant
