@@ -34,6 +34,7 @@ from controller_node.core.rci.result import (
 )
 from controller_node.core.rci.steps import admissible_inputs, input_interval
 from controller_node.core.sets.base import PolytopeError
+from controller_node.core.sets.hull import max_min_scalar
 from controller_node.core.sets.polytope import Box, Polytope, eliminate
 from controller_node.design.case import load_case
 
@@ -358,7 +359,7 @@ def test_scalar_max_min_matches_an_lp():
         alpha[:2] = [1.0, -1.0]                                # a Delta U box: the max is finite
         alpha[2:4] = alpha[4:6] if R > 6 else alpha[2:4]       # repeated slopes
         beta = rng.normal(size=(7, R))
-        t, d = inv.max_min_scalar(beta, alpha)
+        t, d = max_min_scalar(beta, alpha)
         for v in range(beta.shape[0]):
             res = linprog([0.0, -1.0], A_ub=np.c_[alpha, np.ones(R)], b_ub=beta[v],
                           bounds=[(None, None)] * 2, method="highs")

@@ -19,7 +19,8 @@ from ..constraints import ConstraintSet
 from ..sets.base import NO_LIMITS, WorkLimits
 from ..sets.polytope import Polytope
 from .result import CERT_TOL
-from .steps import lift, max_min_scalar
+from ..sets.hull import max_min_scalar
+from .steps import lift
 
 __all__ = ["certify_rci", "CERT_BLOCK_ROWS"]
 

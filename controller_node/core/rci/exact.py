@@ -55,14 +55,14 @@ import numpy as np
 
 from ..constraints import ConstraintSet
 from ..sets.base import EMPTY_TOL, LimitExceeded, PolytopeError
-from ..sets.hull import fm_rows
+from ..sets.hull import fm_rows, max_min_scalar
 from ..sets.polytope import Box, Polytope, eliminate
 from .certificate import certify_rci
 from .result import (
     CERT_TOL, CONV_TOL, W_INFLATION, BudgetExceeded, NotCertified, NotConverged, RCIBudget, RCIMethod, RCIResult,
     Unbounded,
 )
-from .steps import max_min_scalar, step_set_tagged, successor_pairs
+from .steps import step_set_tagged, successor_pairs
 
 __all__ = ["maximal_rci", "MAX_ITER", "ARTIFICIAL_BOX"]
 

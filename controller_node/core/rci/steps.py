@@ -15,11 +15,10 @@ import numpy as np
 from ..constraints import ConstraintSet
 from ..sets import hull
 from ..sets.base import ABS_TOL, HINT_MIN_SLACK, NO_LIMITS, WorkLimits
-from ..sets.hull import max_min_scalar  # noqa: F401  (the kernel lives with the other set kernels)
 from ..sets.polytope import Box, Polytope, eliminate
 
 __all__ = ["lift", "step_set", "step_set_tagged", "successor_pairs", "project_inputs", "admissible_inputs",
-           "input_interval", "max_min_scalar"]
+           "input_interval"]
 
 
 def lift(cs: ConstraintSet, S: Polytope, W_x: Box) -> tuple[np.ndarray, np.ndarray]:
