@@ -218,7 +218,7 @@ def _construct(cs: ConstraintSet, choice: GainChoice, clock: Clock, horizon: int
     n = mdl.n
     F = choice.F if resp is None else choice.F_mpc
     budget = clock.budget
-    tb = make_tube(cs, F, clock, None if resp is None else resp.T)
+    tb = make_tube(cs, F, clock, None, choice.sigma) if resp is None else make_tube(cs, F, clock, resp.T)
     if isinstance(tb, str):
         return _no_certificate(cs, clock, choice, progress, tb)
 

@@ -46,6 +46,7 @@ from ..sets.base import EMPTY_TOL
 from ..sets.lp import LPCount
 from ..sets.polytope import Box
 from .result import W_INFLATION, RCIError, Unbounded
+from .tube_sets import sigma_series
 
 __all__ = ["Blocking", "GainChoice", "search_gain", "sigma_inf", "relative_room", "describe_row", "scaling_rows", "scaling_room", "DETUNE_EXPONENTS",
            "SIGMA_MAX_TERMS", "SCORE_TOL", "PATIENCE"]
@@ -98,7 +99,8 @@ class GainChoice:
     seconds: float
     searched: bool          # False: the MPC gain had room, no search
     F_mpc: np.ndarray | None = None     # the MPC weights' gain (the response LP starts from it)
-    limit: float = float("nan")         # the best relative room of the scaling rows alone (Blocking.limit)
+    #: sigma_inf of F as the construction sums it (when F is the MPC gain: computed once, reused)
+    sigma: np.ndarray | None = None
 
 
 def describe_row(cs: ConstraintSet, r: int) -> str:
@@ -140,30 +142,24 @@ def describe_row(cs: ConstraintSet, r: int) -> str:
     return "an output or state constraint"
 
 
-def sigma_inf(cs: ConstraintSet, F: np.ndarray, W: Box | None = None, deadline: float = np.inf,
-              rel_tol: float = SCORE_TOL) -> np.ndarray | None:
-    """sum_{i>=0} |M Phi^i B_w| w_bar for every row of K (W_x enlarged by W_INFLATION unless ``W``
-    is given), summed until a term is below ``rel_tol`` of the sum (a score, not a bound: the tube
-    built with the chosen gain sums to 1e-15 and is certified); None if Phi is not Schur or the
-    series does not settle within SIGMA_MAX_TERMS terms or before ``deadline`` (perf_counter)."""
+def sigma_inf(cs: ConstraintSet, F: np.ndarray, deadline: float = np.inf, exact: bool = False) -> np.ndarray | None:
+    """sum_{i>=0} |M Phi^i B_w| w_bar for every row of K (W_x enlarged by W_INFLATION, as the
+    construction sees it), by :func:`.tube_sets.sigma_series`: summed until a term is below
+    SCORE_TOL of the sum (a score, not a bound), or with ``exact`` as the construction sums it
+    (then the array is the construction's own and is handed to it). None if Phi is not Schur or
+    the series does not settle within SIGMA_MAX_TERMS terms or before ``deadline`` (perf_counter)."""
     mdl = cs.model
     n = mdl.n
     Phi = mdl.A + mdl.B @ F
     if float(np.max(np.abs(np.linalg.eigvals(Phi)))) >= 1.0:
         return None
-    W = Box(cs.W_x.center, cs.W_x.half * (1.0 + W_INFLATION)) if W is None else W
-    G, H = cs.K.A[:, :n], cs.K.A[:, n:]
-    MP = G + H @ F
-    s = np.zeros(G.shape[0])
-    for i in range(SIGMA_MAX_TERMS):
-        term = W.linear_image_support(MP, mdl.B_w)
-        s = s + term
-        MP = MP @ Phi
-        if i > n and np.max(np.abs(term)) <= rel_tol * max(1e-300, float(np.max(np.abs(s)))):
-            return s
-        if i % 256 == 255 and time.perf_counter() > deadline:
-            return None
-    return None
+    W = Box(cs.W_x.center, cs.W_x.half * (1.0 + W_INFLATION))
+    M = cs.K.A[:, :n] + cs.K.A[:, n:] @ F
+    if exact:
+        return sigma_series(M, Phi, W, mdl.B_w)[0]
+    s, settled = sigma_series(M, Phi, W, mdl.B_w, rel_tol=SCORE_TOL, floor=1e-300, max_terms=SIGMA_MAX_TERMS,
+                              deadline=deadline)
+    return s if settled else None
 
 
 def scaling_rows(cs: ConstraintSet) -> np.ndarray:
@@ -236,11 +232,11 @@ def search_gain(cs: ConstraintSet, Q: np.ndarray, R: np.ndarray, deadline: float
     if spec >= 1.0:
         raise RCIError(f"the LQR gain does not stabilise the incremental model (spectral radius "
                        f"{spec:.6g}); check Q >= 0, R > 0 and stabilisability of (A_m, B_m)")
-    sig0 = sigma_inf(cs, F0, deadline=deadline)
+    sig0 = sigma_inf(cs, F0, exact=True)       # the construction's own sum: make_tube reuses it
     rho0, blk0 = relative_room(cs, sig0, count) if sig0 is not None else (-np.inf, None)
     if rho0 > EMPTY_TOL or not search:
         return GainChoice(F0, "the MPC weights' LQR gain", rho0, 1, None if rho0 > EMPTY_TOL else blk0,
-                          time.perf_counter() - t0, False, F0)
+                          time.perf_counter() - t0, False, F0, sig0)
     best = (rho0, F0, "the MPC weights' LQR gain", blk0)
     limit = scaling_room(cs, sig0) if sig0 is not None else -np.inf
     families = [("MPC", Q, R)]
@@ -261,7 +257,7 @@ def search_gain(cs: ConstraintSet, Q: np.ndarray, R: np.ndarray, deadline: float
                 _, Kk = lqr(cs.model, Qf, Rf * 10.0 ** k)
             except (np.linalg.LinAlgError, ValueError):
                 continue
-            sig = sigma_inf(cs, -Kk, deadline=deadline)
+            sig = sigma_inf(cs, -Kk, deadline)
             tried += 1
             if sig is None:
                 continue
@@ -275,4 +271,4 @@ def search_gain(cs: ConstraintSet, Q: np.ndarray, R: np.ndarray, deadline: float
     if blk is not None:
         blk = replace(blk, limit=limit)
     return GainChoice(F, label, rho, tried, None if rho > EMPTY_TOL else blk, time.perf_counter() - t0, True, F0,
-                      limit)
+                      sig0 if F is F0 else None)

@@ -66,7 +66,6 @@ class Response:
     rows: int
     seconds: float
     status: str
-    limit: float = float("nan")     # Blocking.limit: the LP's room for the scaling rows alone
 
 
 #: the longest response tried (the LP's size grows with L^2)
@@ -131,7 +130,7 @@ def best_response(cs: ConstraintSet, F: np.ndarray, deadline: float) -> Response
         # no room: what could a smaller Delta U give? The same LP with the scaling rows alone
         lim = response_lp(cs, F, deadline, best.L, only_scaling=True)
         if lim is not None:
-            best = replace(best, limit=lim.rel_room, blocking=replace(best.blocking, limit=lim.rel_room))
+            best = replace(best, blocking=replace(best.blocking, limit=lim.rel_room))
     return best
 
 

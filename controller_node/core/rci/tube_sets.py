@@ -19,7 +19,7 @@ from ..sets.polytope import Box
 from .result import W_INFLATION, BudgetExceeded, NotConverged, RCIBudget, RCIError, Unbounded
 
 __all__ = ["Clock", "Tube", "make_tube", "extend", "terminal_blocks", "raise_if_too_large", "check_bounded",
-           "lifted_rows", "reach_limit", "MAX_TERMINAL_BLOCKS", "RED_TOL", "REACH"]
+           "lifted_rows", "reach_limit", "sigma_series", "SIGMA_TOL", "SIGMA_TERMS", "MAX_TERMINAL_BLOCKS", "RED_TOL", "REACH"]
 
 #: largest number of terminal blocks (S is finitely determined long before for Schur Phi)
 MAX_TERMINAL_BLOCKS = 2000
@@ -107,10 +107,41 @@ class Tube:
         return R + self.H @ self.T[i] if i < self.L else R
 
 
-def make_tube(cs: ConstraintSet, F: np.ndarray, clock: Clock, T: np.ndarray | None = None) -> Tube | str:
+#: the construction sums sigma_inf until a term is below this fraction of max(1, the sum)
+SIGMA_TOL = 1e-15
+#: and at most this many terms
+SIGMA_TERMS = 100_000
+
+
+def sigma_series(M: np.ndarray, Phi: np.ndarray, W: Box, B_w: np.ndarray, rel_tol: float = SIGMA_TOL,
+                 floor: float = 1.0, max_terms: int = SIGMA_TERMS, deadline: float = np.inf
+                 ) -> tuple[np.ndarray, bool]:
+    """(sum_{i>=0} h_W((M Phi^i B_w)'), settled): summed until a term is at most ``rel_tol`` times
+    max(``floor``, the sum); ``settled`` False when ``max_terms`` or ``deadline`` (perf_counter,
+    checked every 256 terms) came first (the partial sum is returned). The tail of a Schur matrix
+    decays geometrically. One series for the construction (:func:`make_tube`) and the scores of
+    :mod:`.tube_gain`."""
+    n = Phi.shape[0]
+    Pk = np.eye(n)
+    s = np.zeros(M.shape[0])
+    for i in range(max_terms):
+        term = W.linear_image_support(M @ Pk, B_w)
+        s = s + term
+        Pk = Phi @ Pk
+        if i > n and np.max(np.abs(term)) <= rel_tol * max(floor, float(np.max(np.abs(s)))):
+            return s, True
+        if i % 256 == 255 and time.perf_counter() > deadline:
+            return s, False
+    return s, False
+
+
+def make_tube(cs: ConstraintSet, F: np.ndarray, clock: Clock, T: np.ndarray | None = None,
+              sigma_inf: np.ndarray | None = None) -> Tube | str:
     """Powers, the tightening's limit sigma_inf and the terminal equilibrium xbar; a message
     instead when no equilibrium has room for sigma_inf (the inner approximation is empty).
-    ``T``: the corrections of :mod:`.tube_response` (sigma from the corrected response)."""
+    ``T``: the corrections of :mod:`.tube_response` (sigma from the corrected response).
+    ``sigma_inf``: the fixed-gain tube's limit when the caller has it already, summed by
+    :func:`sigma_series` with its defaults (the choice of the gain did: :mod:`.tube_gain`)."""
     mdl = cs.model
     n, m = mdl.n, mdl.m
     Phi = mdl.A + mdl.B @ F
@@ -126,24 +157,18 @@ def make_tube(cs: ConstraintSet, F: np.ndarray, clock: Clock, T: np.ndarray | No
     s = np.zeros_like(g)
     delta = None
     if T is None:
-        Pk = np.eye(n)
-        for i in range(100_000):
-            term = W.linear_image_support(M @ Pk, mdl.B_w)
-            s = s + term
-            Pk = Phi @ Pk
-            if i > n and np.max(np.abs(term)) <= 1e-15 * max(1.0, float(np.max(np.abs(s)))):
-                break
+        s = sigma_inf if sigma_inf is not None else sigma_series(M, Phi, W, mdl.B_w)[0]
     else:
         # delta_0 = B_w, delta_{i+1} = Phi delta_i + B T_i (T_i = 0 for i >= L)
         I_w = np.eye(mdl.B_w.shape[1])
         delta = [mdl.B_w.copy()]
         d = delta[0]
-        for i in range(100_000):
+        for i in range(SIGMA_TERMS):
             corr = i < T.shape[0]
             term = W.linear_image_support(M @ d + H @ T[i] if corr else M @ d, I_w)
             s = s + term
             d = Phi @ d + mdl.B @ T[i] if corr else Phi @ d
-            if i > T.shape[0] + n and np.max(np.abs(term)) <= 1e-15 * max(1.0, float(np.max(np.abs(s)))):
+            if i > T.shape[0] + n and np.max(np.abs(term)) <= SIGMA_TOL * max(1.0, float(np.max(np.abs(s)))):
                 break
     sigma_inf = s
     # the terminal equilibrium: the origin if it has room, else the one with the most room
