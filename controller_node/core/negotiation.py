@@ -408,7 +408,8 @@ def _scale_invariant(prev: Attempt | None, cur: Attempt) -> str | None:
         return (f"W scaled with Delta U (x{f[0]:g} from du_max {prev.du_max.tolist()} to {cur.du_max.tolist()}), "
                 f"and the rows |Delta u| <= du_max alone, whose bounds scale too, need {1 - b1.limit:.4g}x "
                 f"their room with the best policy found: every smaller Delta U gives the same")
-    same_row = b0.row == b1.row or (b0.what == b1.what and "Delta u" in b0.what)
+    same_row = (b0.normal is not None and b1.normal is not None and b0.normal.shape == b1.normal.shape
+                and bool(np.allclose(b0.normal, b1.normal, rtol=0, atol=1e-9)))
     if same_row and np.isfinite(b0.ratio) and np.isfinite(b1.ratio) and \
             abs(b0.ratio - b1.ratio) <= SCALE_INVARIANT_TOL * max(b0.ratio, b1.ratio):
         return (f"at du_max {prev.du_max.tolist()} the same row needed {b0.ratio:.4g}x its room, at "

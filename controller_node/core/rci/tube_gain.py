@@ -42,13 +42,13 @@ from scipy.linalg import null_space
 
 from ..constraints import ConstraintSet
 from ..model import lqr
-from ..sets.base import EMPTY_TOL
+from ..sets.base import EMPTY_TOL, PolytopeError
 from ..sets.lp import LPCount
 from ..sets.polytope import Box
 from .result import W_INFLATION, RCIError, Unbounded
 from .tube_sets import sigma_series
 
-__all__ = ["Blocking", "GainChoice", "search_gain", "sigma_inf", "relative_room", "describe_row", "scaling_rows", "scaling_room", "DETUNE_EXPONENTS",
+__all__ = ["Blocking", "GainChoice", "search_gain", "sigma_inf", "relative_room", "describe_row", "blocking_row", "scaling_rows", "scaling_room", "DETUNE_EXPONENTS",
            "SIGMA_MAX_TERMS", "SCORE_TOL", "PATIENCE"]
 
 #: R is scaled by 10^k for these k (both weight families)
@@ -71,6 +71,8 @@ class Blocking:
     what: str
     need: float
     room: float
+    #: the row of K itself (unit norm), so that two rounds can tell whether the same row blocked
+    normal: np.ndarray | None = None
     #: the best relative room the method found for the rows of K whose bound scales with Delta U
     #: (the |Delta u_j| <= du_j rows) alone: what any smaller Delta U can at most give when W
     #: scales with Delta U; <= 0 means shrinking cannot cure the failure (nan: not computed)
@@ -202,7 +204,14 @@ def relative_room(cs: ConstraintSet, sig: np.ndarray, count: LPCount) -> tuple[f
     r = int(np.argmin(slack))
     if not np.isfinite(rho):
         rho = float(slack[r])
-    return float(rho), Blocking(r, describe_row(cs, r), float(sig[r]), float(g[r] - G[r] @ x_bar))
+    return float(rho), blocking_row(cs, r, sig, x_bar)
+
+
+def blocking_row(cs: ConstraintSet, r: int, sig: np.ndarray, x_bar: np.ndarray) -> Blocking:
+    """Row r of K as the :class:`Blocking` of a tube with tightening ``sig`` at equilibrium ``x_bar``."""
+    n = cs.model.n
+    a = cs.K.A[r]
+    return Blocking(r, describe_row(cs, r), float(sig[r]), float(cs.K.b[r] - a[:n] @ x_bar), a.copy())
 
 
 def _bryson(cs: ConstraintSet) -> tuple[np.ndarray, np.ndarray] | None:
@@ -211,7 +220,7 @@ def _bryson(cs: ConstraintSet) -> tuple[np.ndarray, np.ndarray] | None:
     n, m = mdl.n, mdl.m
     try:
         lo, hi = cs.K.bounding_box()
-    except Exception:    # an unbounded K (states bounded only through the dynamics): no Bryson scale
+    except PolytopeError:    # qhull and the LPs could not bound K: no Bryson scale
         return None
     half = (hi - lo) / 2
     if not np.all(np.isfinite(half)) or np.any(half <= 0):

@@ -45,7 +45,7 @@ from scipy.optimize import linprog
 
 from ..constraints import ConstraintSet
 from .result import W_INFLATION
-from .tube_gain import Blocking, describe_row, scaling_rows
+from .tube_gain import Blocking, blocking_row, scaling_rows
 
 __all__ = ["Response", "best_response", "response_lp", "response_lengths", "MAX_RESPONSE", "TAIL_TERMS"]
 
@@ -257,5 +257,5 @@ def response_lp(cs: ConstraintSet, F: np.ndarray, deadline: float, L: int, only_
         sig[r] = a[:, pos[int(rep[r])], :].sum() + tau[r] @ bL.sum(axis=1)
     slack = (g - G @ x_bar - sig) / s_scale
     r = int(np.argmin(slack))
-    blk = Blocking(r, describe_row(cs, r), float(sig[r]), float(g[r] - G[r] @ x_bar))
+    blk = blocking_row(cs, r, sig, x_bar)
     return Response(T, float(x[ot]), blk, L, nv, nrow, time.perf_counter() - t0, res.message)
