@@ -51,25 +51,27 @@ class Certificate:
     seconds: float
 
 
+def _coordinate_bound(warm: WarmLP, k: int, clock: Clock) -> float:
+    """A bound on |y_k| over P from the two LPs along +-e_k (doubled, for the LPs' accuracy)."""
+    e = np.zeros(warm.A.shape[1])
+    e[k] = 1.0
+    vals = []
+    for sgn in (1.0, -1.0):
+        st, v, _ = warm.max(sgn * e)
+        if st == 2:
+            raise PolytopeError("support of an empty set")
+        if st == 3:
+            raise UnboundedError("the lifted set is unbounded in a direction that must be bounded")
+        vals.append(abs(v))
+        clock.check_time("certificate (bounding box)")
+    return 2.0 * max(vals) + 1e-9
+
+
 def _box_lps(PA: np.ndarray, b: np.ndarray, clock: Clock) -> np.ndarray:
     """ymax >= |y| on P from 2 dim(y) LPs (the bounding box, doubled), on one warm DAQP workspace
-    (each solve starts from the previous working set: issue 19's 10-state column, 264 LPs over 800
-    rows, 5.2 s cold); any value but an optimum is re-solved cold (WarmLP)."""
-    d = PA.shape[1]
-    hi, lo = np.empty(d), np.empty(d)
+    (any value but an optimum is re-solved cold: WarmLP)."""
     warm = WarmLP(PA, b)
-    for k in range(d):
-        e = np.zeros(d)
-        e[k] = 1.0
-        for sgn, out in ((1.0, hi), (-1.0, lo)):
-            st, v, _ = warm.max(sgn * e)
-            if st == 2:
-                raise PolytopeError("support of an empty set")
-            if st == 3:
-                raise UnboundedError("the lifted set is unbounded in a direction that must be bounded")
-            out[k] = sgn * v
-            clock.check_time("certificate (bounding box)")
-    return 2.0 * np.maximum(np.abs(hi), np.abs(lo)) + 1e-9
+    return np.array([_coordinate_bound(warm, k, clock) for k in range(PA.shape[1])])
 
 
 def certify_implicit(cs: ConstraintSet, C: LiftedSet, budget: RCIBudget | None = None, *,
@@ -277,19 +279,8 @@ def certify_implicit(cs: ConstraintSet, C: LiftedSet, budget: RCIBudget | None =
             if weight[batch[0]] <= 0:
                 batch = np.flatnonzero(~done)
             for k in batch:
-                e = np.zeros(PA.shape[1])
-                e[k] = 1.0
-                vals = []
-                for sgn in (1.0, -1.0):
-                    st, v, _ = warm.max(sgn * e)
-                    lps += 1
-                    if st == 2:
-                        raise PolytopeError("support of an empty set")
-                    if st == 3:
-                        raise UnboundedError("the lifted set is unbounded in a direction that must be bounded")
-                    vals.append(abs(v))
-                    clock.check_time("certificate (bounding box)")
-                ymax[k] = min(ymax[k], 2.0 * max(vals) + 1e-9)
+                ymax[k] = min(ymax[k], _coordinate_bound(warm, int(k), clock))
+                lps += 2
                 done[k] = True
             bound = bounds(ymax)
     slack = beta - bound

@@ -219,13 +219,13 @@ def choose_horizon(tb: Tube, cs: ConstraintSet, grow, clock: Clock, horizon: int
         return nominal[N]
 
     sup: dict[tuple[int, str, int], float] = {}
-    timed_out = [False]
+    searching = True        # the deadline applies to the search only
 
     def h(N: int, which: str, k: int) -> float:
         key = (N, which, k)
         if key not in sup:
             clock.check_time(f"horizon search, N_t = {N}")
-            if time.perf_counter() > deadline and nominal and not timed_out[0]:
+            if searching and nominal and time.perf_counter() > deadline:
                 raise _SearchTime
             sup[key] = nom(N).support(D[k], which)
         return sup[key]
@@ -260,7 +260,7 @@ def choose_horizon(tb: Tube, cs: ConstraintSet, grow, clock: Clock, horizon: int
             return all(h(top, "F", k) - h(N, "F", k) <= GROWTH_TOL * width for k in (i, j))
         return pred
 
-    stalled = False
+    stalled = truncated = False
     if horizon is not None:
         N = int(horizon)
     else:
@@ -302,14 +302,13 @@ def choose_horizon(tb: Tube, cs: ConstraintSet, grow, clock: Clock, horizon: int
             # the largest N built is the one whose construction ran into the deadline, and its
             # certificate costs the most; the one before it leaves the rest of the budget its share
             built = sorted(nominal)
-            N, stalled, timed_out[0] = (built[-2] if len(built) > 1 else built[-1]), True, True
+            N, stalled, truncated = (built[-2] if len(built) > 1 else built[-1]), True, True
             log.info("implicit RCI: the horizon search reached its share of the budget; N_t = %d, the "
                      "largest horizon but one built (the set is certified as any other, only possibly "
                      "smaller)", N)
     # the corrections of a disturbance response must fall inside the plan (tube_response: L <= N_t)
     N = max(N, int(min_horizon))
-    truncated = timed_out[0]
-    timed_out[0] = True        # the deadline is for the search only
+    searching = False
     final = nom(N)
     final.truncated = truncated
     if horizon is None:

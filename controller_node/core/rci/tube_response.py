@@ -169,8 +169,8 @@ def response_lp(cs: ConstraintSet, F: np.ndarray, deadline: float, L: int, only_
     oT, oa, ob, oy, ot = 0, nT, nT + na, nT + na + nb, nT + na + nb + q
     nv = ot + 1
 
-    def iT(i, k):     # columns of T_i[:, k]
-        return oT + (i * nw + k) * m + np.arange(m)
+    # the columns of T_l[:, k] for every l < L and k: cols_T[k, l] (nw x L x m)
+    cols_T = oT + (np.arange(L)[None, :, None] * nw + np.arange(nw)[:, None, None]) * m + np.arange(m)[None, None, :]
 
     # condensed response per unit column k (scaled by w_k): D0_i = M Phi^i B_w, D_{i,l} = M Phi^{i-1-l} B
     MPhi = [M]
@@ -195,7 +195,7 @@ def response_lp(cs: ConstraintSet, F: np.ndarray, deadline: float, L: int, only_
         for sgn in (1.0, -1.0):
             r_idx = nrow + np.arange(R * nw).reshape(R, nw)
             # T part
-            lcols = np.array([[iT(l, k) for l in range(i + 1)] for k in range(nw)])   # nw x (i+1) x m
+            lcols = cols_T[:, : i + 1]                                   # nw x (i+1) x m
             rr = np.broadcast_to(r_idx[:, :, None, None], (R, nw, i + 1, m))
             cc = np.broadcast_to(lcols[None], (R, nw, i + 1, m))
             vv = np.broadcast_to(sgn * coef[:, None, :, :] * w[live][None, :, None, None], (R, nw, i + 1, m))
@@ -211,7 +211,7 @@ def response_lp(cs: ConstraintSet, F: np.ndarray, deadline: float, L: int, only_
     coefL = np.stack([PhiP[L - 1 - l] @ B for l in range(L)], axis=1)     # n x L x m
     for sgn in (1.0, -1.0):
         r_idx = nrow + np.arange(n * nw).reshape(n, nw)
-        lcols = np.array([[iT(l, k) for l in range(L)] for k in range(nw)])   # nw x L x m
+        lcols = cols_T                                                # nw x L x m
         rr = np.broadcast_to(r_idx[:, :, None, None], (n, nw, L, m))
         cc = np.broadcast_to(lcols[None], (n, nw, L, m))
         vv = np.broadcast_to(sgn * coefL[:, None, :, :] * w[live][None, :, None, None], (n, nw, L, m))
