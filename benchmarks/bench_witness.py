@@ -7,7 +7,7 @@ For each system the method under test runs in a child process (fork; its own tim
 BLAS on one thread, killed after 60 s): :func:`controller_node.core.negotiation.negotiate` with
 ``RCIPlanner("auto", Q, R, RCIBudget())`` and the default 12 rounds (the MPC setup is not part of
 it: bench_pipeline has that). Its outcome is read from ``Attempt.outcome`` / ``NegotiationError``
-attributes where present (:func:`classify`). Then, in children of their own (60 s each), the witness
+attributes (:func:`classify`). Then, in children of their own (60 s each), the witness
 is evaluated at the Delta U the negotiation tried (its attempts, collected by ``on_round``): the
 first, the smallest, and where only the smallest shows a set the rounds in between in order, so
 that a line can say "at round k a robust control invariant (RCI) set exists".
@@ -62,52 +62,30 @@ def build_random(n_p: int, m: int, unstable: bool, seed: int):
     return LocalActuatorPort(act), model, lim, r
 
 
-def _value(outcome) -> str:
-    return str(getattr(outcome, "value", outcome) or "").lower()
+def classify(exc) -> tuple[str, str]:
+    """(kind, short reason) of a failed negotiation, by its typed outcome (``NegotiationError.outcome``,
+    an Outcome) and, for a failed round, the RCI error's code (``Attempt.code``); no message is read."""
+    from controller_node.core.negotiation import Outcome
+    from controller_node.core.rci.result import BudgetExceeded
 
-
-def classify(exc, rounds: list) -> tuple[str, str]:
-    """(kind, short reason) of a failed negotiation: by ``exc.outcome`` or the last round's
-    ``Attempt.outcome`` (an Outcome enum), the error code in the reason, and the message text last."""
-    msg = str(exc)
-    out = getattr(exc, "outcome", None)
-    last = rounds[-1] if rounds else None
-    v = _value(out) if out is not None else (last["outcome"] if last else "")
-    reason = (last["reason"] if last else "") or msg
-    if "budget" in v:
-        return "budget", reason
-    if "empty" in v:
-        return "proven empty", reason
-    if "certif" in v:
-        return "no certificate", reason
-    if "room" in v:
-        return "no room", reason
-    if v == "failed":
-        code = reason.split(":", 1)[0].upper()
-        if "BUDGET" in code or "budget exceeded" in msg:
-            return "budget", reason
-        if "UNBOUND" in code:
-            return "other", reason
-        return "no certificate", reason
-    if v == "short":
-        return "other", reason
-    if "C is empty" in msg:                                 # last resort: the message
-        return "proven empty", msg
-    if "budget" in msg.lower():
-        return "budget", msg
-    return "other", msg
+    last = exc.attempts[-1] if exc.attempts else None
+    reason = last.reason if last is not None else str(exc)
+    kind = {Outcome.EMPTY: "proven empty", Outcome.NO_CERTIFICATE: "no certificate",
+            Outcome.NO_ROOM: "no room"}.get(exc.outcome, "other")
+    if exc.outcome is Outcome.FAILED and last is not None and last.code == BudgetExceeded.code:
+        kind = "budget"
+    return kind, reason
 
 
 def _attempt_record(att) -> dict:
-    return dict(du=np.asarray(att.du_max, float).tolist(), outcome=_value(getattr(att, "outcome", "")),
-                reason=str(getattr(att, "reason", ""))[:160])
+    return dict(du=np.asarray(att.du_max, float).tolist(), outcome=att.outcome.value, reason=att.reason[:160])
 
 
 def _method_job(n_p: int, m: int, unstable: bool, seed: int, q):
     _pin()
     from controller_node.core.negotiation import NegotiationError, negotiate
     from controller_node.core.rci.planner import RCIPlanner
-    from controller_node.core.rci.result import RCIBudget, RCIError
+    from controller_node.core.rci.result import BudgetExceeded, RCIBudget, RCIError
 
     port, model, lim, r = build_random(n_p, m, unstable, seed)
     seen: list[dict] = []
@@ -116,19 +94,18 @@ def _method_job(n_p: int, m: int, unstable: bool, seed: int, q):
     try:
         neg = negotiate(port, model, du_bar=r["du"], limits=lim, on_round=lambda a: seen.append(_attempt_record(a)),
                         rci=RCIPlanner("auto", r["Q"], r["R"], RCIBudget(), progress=False))
-        info.update(kind="certified", reason=neg.attempts[-1].reason, method=str(getattr(neg.rci.method, "value",
-                    neg.rci.method)), rows=int(neg.rci.C.n_rows))
+        info.update(kind="certified", reason=neg.attempts[-1].reason, method=neg.rci.method.value,
+                    rows=int(neg.rci.C.n_rows))
         info["rounds"] = [_attempt_record(a) for a in neg.attempts]
         info["rounds_from"] = "attempts"
     except NegotiationError as exc:
-        atts = getattr(exc, "attempts", None)
-        if atts:
-            info["rounds"], info["rounds_from"] = [_attempt_record(a) for a in atts], "error.attempts"
-        info["kind"], info["reason"] = classify(exc, info["rounds"])
+        if exc.attempts:
+            info["rounds"], info["rounds_from"] = [_attempt_record(a) for a in exc.attempts], "error.attempts"
+        info["kind"], info["reason"] = classify(exc)
         info["message"] = str(exc)[:240]
     except RCIError as exc:
-        info["kind"] = "budget" if "BUDGET" in str(getattr(exc, "code", "")) else "other"
-        info["reason"] = f"{getattr(exc, 'code', type(exc).__name__)}: {exc}"
+        info["kind"] = "budget" if exc.code == BudgetExceeded.code else "other"
+        info["reason"] = f"{exc.code}: {exc}"
     except Exception as exc:  # noqa: BLE001 (the table shows it)
         info["kind"], info["reason"] = "other", f"{type(exc).__name__}: {exc}"
     info["reason"] = info["reason"][:160]

@@ -148,6 +148,8 @@ class Attempt:
     outcome: Outcome = Outcome.FAILED
     #: a no-certificate round: the blocking row of the implicit method (:class:`~.rci.tube_gain.Blocking`)
     blocking: object | None = None
+    #: a failed round: the RCI error's code (``RCIError.code``, e.g. ``BudgetExceeded.code``), else ""
+    code: str = ""
 
 
 @dataclass(frozen=True, eq=False)
@@ -299,7 +301,7 @@ def negotiate(
             record(Attempt(du, W_x, W_u, False, str(exc), 0, 0.0, 0.0, Outcome.NO_ROOM))
             return None
         except RCIError as exc:   # unbounded, not certified, over budget: no contract from this round
-            record(Attempt(du, W_x, W_u, False, f"{exc.code}: {exc}", 0, 0.0, 0.0, Outcome.FAILED))
+            record(Attempt(du, W_x, W_u, False, f"{exc.code}: {exc}", 0, 0.0, 0.0, Outcome.FAILED, code=exc.code))
             log.info("negotiation round %d: du_max %s: %s", len(attempts), np.array2string(du, precision=5), exc)
             if isinstance(exc, Unbounded):
                 raise NegotiationError(str(exc), Outcome.FAILED, attempts) from None

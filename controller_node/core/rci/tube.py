@@ -119,11 +119,11 @@ from .tube_horizon import choose_horizon
 from .tube_prune import PRUNE_SECONDS, PRUNE_SHARE, prune
 from .tube_sets import Clock, extend, make_tube
 
-__all__ = ["implicit_rci", "GAIN_SHARE", "HORIZON_SHARE"]
+__all__ = ["implicit_rci", "GAIN_SHARE", "HORIZON_SHARE", "RESPONSE_SHARE"]
 
 #: share of the budget the choice of the tube's gain may use (:func:`.tube_gain.search_gain`)
 GAIN_SHARE = 0.3
-#: the horizon search ends by this share of the budget (with the largest N_t built: every N_t gives a
+#: the horizon search ends by this share of the budget (with the largest N_t but one built: every N_t gives a
 #: certified set), leaving the rest to the pruning and the certificate
 HORIZON_SHARE = 0.45
 #: the disturbance-response LP (only where no gain has room) ends by this share of the budget
